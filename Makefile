@@ -1,0 +1,31 @@
+# Two commands do all the set-up on a fresh machine: `make run` and `make test`.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: run test bench model reproduce clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[test,video]'
+	touch $(STAMP)
+
+run: $(STAMP)
+	$(BIN)/deltasim run --traj T1 --ctrl fopid --out runs --plot
+
+test: $(STAMP)
+	MUJOCO_GL=egl $(BIN)/python -m pytest
+
+bench: $(STAMP)
+	$(BIN)/python scripts/bench.py
+
+model: $(STAMP)
+	$(BIN)/python scripts/build_model.py
+
+reproduce: $(STAMP)
+	$(BIN)/python scripts/reproduce_paper.py
+
+clean:
+	rm -rf $(VENV) runs
