@@ -1,0 +1,172 @@
+"""DeltaGeometry: the single source of truth for the robot's dimensions and masses.
+
+Frames
+------
+Everything in deltasim is expressed in the paper's base frame Σ (Section 2.1, Fig. 2): origin at
+the centre of the fixed platform, z **along gravity** (downward), chain i's shoulder on the ray at
+angle φ_i from x. The arm angle α_i is measured from the base plane and is positive downward.
+MuJoCo's world has z up; the MJCF places a `base` body whose frame *is* Σ (rotated by π about the
+world x axis, lifted to `base_height_m`), so the robot's bodies are written directly in Σ.
+
+Units: SI inside (m, kg, s, rad). Millimetres and degrees appear only at the user-facing edges.
+
+References
+----------
+Angel & Viola (2018), Section 2.1 and eq. (10) (Δr = R - r, L_a, L_b, φ_i).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from deltasim.errors import GeometryError
+
+GRAVITY_M_S2 = 9.81
+"""Gravitational acceleration used everywhere (MuJoCo's default |g|)."""
+
+
+@dataclass(frozen=True)
+class DeltaGeometry:
+    """Dimensions and masses of the delta robot (SI units).
+
+    Defaults are the authors' prototype as recovered from their planner files
+    (``../shared/reference/README.md``: Δr = 0.160 m, L_a = 0.265 m, L_b = 0.560 m) and masses
+    chosen so that the paper's lumped parameters θ1 and θ5 (eq. 20) match the authors' identified
+    vector; ``models/delta/README.md`` records the origin of every number.
+    """
+
+    base_radius_m: float = 0.200
+    """R: shoulder axis distance from the base centre. Only R - r is observable in the authors'
+    data; R = 0.200 m is a typical value for a delta of this size and leaves room for the motors."""
+    platform_radius_m: float = 0.040
+    """r: distance of each forearm's lower hinge line from the platform centre (R - r = 0.160 m)."""
+    arm_length_m: float = 0.265
+    """L_a: shoulder axis to elbow axis."""
+    forearm_length_m: float = 0.560
+    """L_b: rod length, ball centre to ball centre."""
+    chain_angles_deg: tuple[float, float, float] = (0.0, 120.0, 240.0)
+    """φ_i: angle of chain i's shoulder about the base z axis."""
+    parallelogram_width_m: float = 0.060
+    """Distance between the two rods of one forearm (the parallelogram's short side)."""
+
+    arm_mass_kg: float = 0.1052
+    """m_a: one arm's mass (beam + elbow bar); chosen with the rod mass so that θ5 = 0.2534 N·m."""
+    rod_mass_kg: float = 0.045
+    """Mass of one forearm rod (a forearm has two); a 8 mm carbon rod of 0.56 m."""
+    platform_mass_kg: float = 2.23
+    """m_mp: mobile platform mass; chosen so the holding torque at home is the authors' ≈1.95 N·m."""
+    motor_inertia_kgm2: float = 0.0637
+    """I_m: motor + gearbox inertia reflected to the shoulder (MuJoCo `armature`), chosen so that
+    θ1 = I_m + I_arm + m_b L_a² = 0.0693 kg·m²."""
+    joint_damping_nms: float = 0.0
+    """Viscous friction of the shoulder joints; the paper's model (eq. 15) has none."""
+
+    arm_section_m: tuple[float, float] = (0.030, 0.020)
+    """Arm beam cross-section (height along the hinge axis, thickness); shapes the arm mesh."""
+    rod_radius_m: float = 0.004
+    """Forearm rod radius; shapes the rod mesh."""
+    platform_thickness_m: float = 0.012
+    """Platform plate thickness; shapes the platform mesh."""
+    base_height_m: float = 1.0
+    """Height of the base frame Σ above MuJoCo's floor (world z up)."""
+
+    def __post_init__(self) -> None:
+        positive = {
+            "base_radius_m": self.base_radius_m,
+            "arm_length_m": self.arm_length_m,
+            "forearm_length_m": self.forearm_length_m,
+            "parallelogram_width_m": self.parallelogram_width_m,
+            "arm_mass_kg": self.arm_mass_kg,
+            "rod_mass_kg": self.rod_mass_kg,
+            "platform_mass_kg": self.platform_mass_kg,
+            "rod_radius_m": self.rod_radius_m,
+            "platform_thickness_m": self.platform_thickness_m,
+            "base_height_m": self.base_height_m,
+        }
+        for name, value in positive.items():
+            if not (math.isfinite(value) and value > 0):
+                raise GeometryError(f"geometry: {name} must be a positive finite number, got {value!r}")
+        for name in ("platform_radius_m", "motor_inertia_kgm2", "joint_damping_nms"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise GeometryError(f"geometry: {name} must be >= 0, got {value!r}")
+        if self.platform_radius_m >= self.base_radius_m:
+            raise GeometryError(
+                f"geometry: platform radius r = {self.platform_radius_m} m must be smaller than the "
+                f"base radius R = {self.base_radius_m} m (the paper's Δr = R - r > 0)"
+            )
+        if self.forearm_length_m <= self.arm_length_m:
+            raise GeometryError(
+                f"geometry: forearm L_b = {self.forearm_length_m} m must be longer than the arm "
+                f"L_a = {self.arm_length_m} m for a workspace below the base"
+            )
+        if len(self.chain_angles_deg) != 3:
+            raise GeometryError(f"geometry: need 3 chain angles, got {self.chain_angles_deg!r}")
+        if len(self.arm_section_m) != 2 or min(self.arm_section_m) <= 0:
+            raise GeometryError(f"geometry: arm_section_m must be two positive numbers, got {self.arm_section_m!r}")
+        if self.parallelogram_width_m / 2 + self.rod_radius_m > 0.5 * self.forearm_length_m:
+            raise GeometryError("geometry: parallelogram wider than its rods are long")
+
+    # -- derived quantities -------------------------------------------------------------------
+    @property
+    def delta_r_m(self) -> float:
+        """Δr = R - r (eq. 10), the only radius the kinematics sees."""
+        return self.base_radius_m - self.platform_radius_m
+
+    @property
+    def chain_angles_rad(self) -> np.ndarray:
+        """φ_i in radians, shape (3,)."""
+        return np.radians(np.asarray(self.chain_angles_deg, dtype=float))
+
+    def radial_unit(self, chain: int) -> np.ndarray:
+        """Unit vector from the base centre towards chain `chain`'s shoulder (base frame)."""
+        phi = self.chain_angles_rad[chain]
+        return np.array([math.cos(phi), math.sin(phi), 0.0])
+
+    def tangent_unit(self, chain: int) -> np.ndarray:
+        """Unit vector along chain `chain`'s shoulder axis (perpendicular to radial, in the base plane)."""
+        phi = self.chain_angles_rad[chain]
+        return np.array([-math.sin(phi), math.cos(phi), 0.0])
+
+    @property
+    def forearm_mass_kg(self) -> float:
+        """m_b as used in eq. (14)-(15) and (20): the two rods of one forearm."""
+        return 2.0 * self.rod_mass_kg
+
+    # -- configuration as data ----------------------------------------------------------------
+    def to_dict(self) -> dict:
+        """Plain-JSON form (tuples become lists)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "DeltaGeometry":
+        """Build from `to_dict` output; unknown keys are an error that names them."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise GeometryError(f"geometry: unknown field(s) {unknown}; valid: {sorted(names)}")
+        kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        return cls(**kwargs)
+
+    @classmethod
+    def from_json(cls, path: str | Path) -> "DeltaGeometry":
+        """Load from a JSON file written by `to_json`."""
+        try:
+            data = json.loads(Path(path).read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise GeometryError(f"geometry: cannot read {path}: {exc}") from None
+        return cls.from_dict(data)
+
+    def to_json(self, path: str | Path) -> None:
+        """Write as JSON."""
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+
+PAPER_GEOMETRY = DeltaGeometry()
+"""The authors' prototype (defaults)."""

@@ -1,0 +1,230 @@
+"""Inverse and forward kinematics of the delta robot, its Jacobian and the Jacobian's derivative.
+
+All functions work in the paper's base frame Σ (z along gravity, α positive downward) in SI
+units, and accept batches: positions of shape (..., 3) give joint angles of shape (..., 3).
+
+The chain constraint is eq. (1) with the sphere centres of eq. (10):
+``|p - C_i(α_i)|² = L_b²``, ``C_i = ((Δr + L_a cos α_i) cos φ_i, (Δr + L_a cos α_i) sin φ_i,
+L_a sin α_i)``. Differentiating it gives ``A(p, α) ṗ = B(p, α) α̇`` with rows
+``A_i = (p - C_i)ᵀ`` and ``B = diag((p - C_i)·C_i'(α_i))``, hence the Jacobian
+``J = B⁻¹A`` (α̇ = J ṗ).
+
+References
+----------
+Angel & Viola (2018), Sections 2.2-2.3, eq. (1)-(5), (10).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from deltasim.errors import WorkspaceError
+from deltasim.geometry import DeltaGeometry
+
+DEFAULT_MAX_CONDITION = 50.0
+"""Largest Jacobian condition number accepted as "not near a singularity". Over the paper's
+trajectories cond(J) stays below 4; 50 keeps a wide margin while refusing poses where a chain's
+forearm is nearly aligned with its arm or the forearms are nearly coplanar."""
+
+
+class DeltaKinematics:
+    """Closed-form kinematics for one `DeltaGeometry` (positions in m, angles in rad)."""
+
+    def __init__(self, geometry: DeltaGeometry, max_condition: float = DEFAULT_MAX_CONDITION):
+        if not max_condition > 1.0:
+            raise ValueError(f"max_condition must be > 1, got {max_condition!r}")
+        self.geometry = geometry
+        self.max_condition = float(max_condition)
+        phi = geometry.chain_angles_rad
+        self._cos_phi = np.cos(phi)
+        self._sin_phi = np.sin(phi)
+        self._dr = geometry.delta_r_m
+        self._la = geometry.arm_length_m
+        self._lb = geometry.forearm_length_m
+
+    # -- sphere centres (eq. 10) ---------------------------------------------------------------
+    def sphere_centres(self, alpha: np.ndarray) -> np.ndarray:
+        """C_i(α_i) of eq. (10), shape (..., 3 chains, 3 coords): the elbow moved in by r."""
+        alpha = np.asarray(alpha, dtype=float)
+        rho = self._dr + self._la * np.cos(alpha)
+        return np.stack([rho * self._cos_phi, rho * self._sin_phi, self._la * np.sin(alpha)], axis=-1)
+
+    def sphere_centres_dalpha(self, alpha: np.ndarray) -> np.ndarray:
+        """dC_i/dα_i, shape (..., 3, 3)."""
+        alpha = np.asarray(alpha, dtype=float)
+        s = -self._la * np.sin(alpha)
+        return np.stack([s * self._cos_phi, s * self._sin_phi, self._la * np.cos(alpha)], axis=-1)
+
+    def sphere_centres_d2alpha(self, alpha: np.ndarray) -> np.ndarray:
+        """d²C_i/dα_i², shape (..., 3, 3)."""
+        alpha = np.asarray(alpha, dtype=float)
+        c = -self._la * np.cos(alpha)
+        return np.stack([c * self._cos_phi, c * self._sin_phi, -self._la * np.sin(alpha)], axis=-1)
+
+    def elbow_positions(self, alpha: np.ndarray) -> np.ndarray:
+        """Elbow-axis midpoints (base frame, m), shape (..., 3, 3): C_i shifted out by r."""
+        centres = self.sphere_centres(alpha)
+        r = self.geometry.platform_radius_m
+        shift = np.stack([r * self._cos_phi, r * self._sin_phi, np.zeros(3)], axis=-1)
+        return centres + shift
+
+    # -- inverse kinematics (eq. 1-5) ----------------------------------------------------------
+    def inverse(self, position_m: np.ndarray, check: bool = True) -> np.ndarray:
+        """Joint angles α (rad) of platform position(s) p (m); the elbow-out branch of eq. (4)-(5).
+
+        In chain i's frame (x' radial, y' tangential) the constraint reduces to
+        ``X cos α + z sin α = K`` with ``X = x' - Δr``, ``K = (X² + y'² + z² + L_a² - L_b²)/(2 L_a)``,
+        so ``α = atan2(z, X) - acos(K / hypot(X, z))``.
+
+        Raises
+        ------
+        WorkspaceError
+            If a chain cannot reach p, or (``check=True``) p is above the base plane or near a
+            singularity (Jacobian condition number above ``max_condition``).
+        """
+        p = np.asarray(position_m, dtype=float)
+        if p.shape[-1:] != (3,):
+            raise ValueError(f"position must have shape (..., 3), got {p.shape}")
+        if not np.all(np.isfinite(p)):
+            raise WorkspaceError(f"position {_fmt_mm(p)} is not finite")
+        x, y, z = p[..., 0:1], p[..., 1:2], p[..., 2:3]
+        xr = x * self._cos_phi + y * self._sin_phi
+        yt = -x * self._sin_phi + y * self._cos_phi
+        big_x = xr - self._dr
+        k = (big_x**2 + yt**2 + z**2 + self._la**2 - self._lb**2) / (2.0 * self._la)
+        rho = np.hypot(big_x, z)
+        ratio = k / rho
+        if np.any(np.abs(ratio) > 1.0):
+            self._raise_unreachable(p, ratio)
+        alpha = np.arctan2(z, big_x) - np.arccos(ratio)
+        alpha = (alpha + np.pi) % (2 * np.pi) - np.pi
+        if check:
+            self.check(p, alpha)
+        return alpha
+
+    def _raise_unreachable(self, p: np.ndarray, ratio: np.ndarray) -> None:
+        bad = np.argwhere(np.abs(ratio) > 1.0)[0]
+        index, chain = tuple(bad[:-1]), int(bad[-1])
+        point = p[index] if index else p
+        why = (
+            "too far from the shoulder: the forearm cannot stretch to it"
+            if ratio[tuple(bad)] > 0 or np.linalg.norm(point) > self._lb
+            else "too close to the shoulder: arm and forearm cannot fold onto it"
+        )
+        raise WorkspaceError(f"point {_fmt_mm(point)} is outside the workspace: chain {chain + 1} cannot reach it ({why})")
+
+    # -- forward kinematics (Section 2.3) --------------------------------------------------------
+    def forward(self, alpha_rad: np.ndarray) -> np.ndarray:
+        """Platform position (m) of joint angles α: intersection of the three spheres of radius L_b
+        centred at C_i(α_i), on the branch below the shoulders (larger z, along gravity).
+
+        Raises
+        ------
+        WorkspaceError
+            If the spheres do not intersect (no assembly for these joint angles).
+        """
+        alpha = np.asarray(alpha_rad, dtype=float)
+        c = self.sphere_centres(alpha)
+        c1, c2, c3 = c[..., 0, :], c[..., 1, :], c[..., 2, :]
+        # Trilateration in the frame (e_x, e_y, e_z) spanned by the centres.
+        d21 = c2 - c1
+        d = np.linalg.norm(d21, axis=-1, keepdims=True)
+        ex = d21 / d
+        d31 = c3 - c1
+        i = np.sum(ex * d31, axis=-1, keepdims=True)
+        ey_raw = d31 - i * ex
+        jn = np.linalg.norm(ey_raw, axis=-1, keepdims=True)
+        ey = ey_raw / jn
+        ez = np.cross(ex, ey)
+        # Equal radii: x = d/2, y = (i² + j² - 2 i x) / (2 j).
+        px = d / 2.0
+        py = (i**2 + jn**2 - 2.0 * i * px) / (2.0 * jn)
+        pz2 = self._lb**2 - px**2 - py**2
+        if np.any(pz2 < 0):
+            raise WorkspaceError(f"joint angles {_fmt_deg(alpha)} have no assembly: the forearm spheres do not meet")
+        pz = np.sqrt(pz2)
+        base = c1 + px * ex + py * ey
+        # Pick the branch along gravity (base-frame +z): the one the robot hangs in.
+        sign = np.where(ez[..., 2:3] >= 0, 1.0, -1.0)
+        return base + sign * pz * ez
+
+    # -- Jacobian ------------------------------------------------------------------------------
+    def _a_b(self, p: np.ndarray, alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        c = self.sphere_centres(alpha)
+        dc = self.sphere_centres_dalpha(alpha)
+        a = p[..., None, :] - c  # rows (p - C_i)
+        b = np.sum(a * dc, axis=-1)  # diagonal entries
+        return a, b, dc
+
+    def jacobian(self, position_m: np.ndarray, alpha_rad: np.ndarray) -> np.ndarray:
+        """J with α̇ = J ṗ (rad/m), shape (..., 3, 3)."""
+        a, b, _ = self._a_b(np.asarray(position_m, float), np.asarray(alpha_rad, float))
+        return a / b[..., :, None]
+
+    def joint_velocity(self, position_m, alpha_rad, velocity_m_s) -> np.ndarray:
+        """α̇ (rad/s) of a platform velocity ṗ (m/s)."""
+        j = self.jacobian(position_m, alpha_rad)
+        return np.einsum("...ij,...j->...i", j, np.asarray(velocity_m_s, float))
+
+    def joint_acceleration(self, position_m, alpha_rad, velocity_m_s, alpha_dot_rad_s, acceleration_m_s2) -> np.ndarray:
+        """α̈ (rad/s²) from the platform's p, ṗ, p̈: α̈ = J p̈ + J̇ ṗ."""
+        jdot = self.jacobian_dot(position_m, alpha_rad, velocity_m_s, alpha_dot_rad_s)
+        j = self.jacobian(position_m, alpha_rad)
+        pd = np.asarray(velocity_m_s, float)
+        pdd = np.asarray(acceleration_m_s2, float)
+        return np.einsum("...ij,...j->...i", j, pdd) + np.einsum("...ij,...j->...i", jdot, pd)
+
+    def jacobian_dot(self, position_m, alpha_rad, velocity_m_s, alpha_dot_rad_s) -> np.ndarray:
+        """dJ/dt (rad/(m·s)), shape (..., 3, 3), from J = B⁻¹A: J̇ = B⁻¹(Ȧ - Ḃ J)."""
+        p = np.asarray(position_m, float)
+        alpha = np.asarray(alpha_rad, float)
+        pd = np.asarray(velocity_m_s, float)
+        ad = np.asarray(alpha_dot_rad_s, float)
+        a, b, dc = self._a_b(p, alpha)
+        ddc = self.sphere_centres_d2alpha(alpha)
+        a_dot = pd[..., None, :] - dc * ad[..., :, None]
+        b_dot = np.sum(a_dot * dc, axis=-1) + np.sum(a * ddc, axis=-1) * ad
+        j = a / b[..., :, None]
+        return (a_dot - b_dot[..., :, None] * j) / b[..., :, None]
+
+    def condition_number(self, position_m, alpha_rad=None) -> np.ndarray:
+        """2-norm condition number of J at p (computed from IK if α is not given)."""
+        if alpha_rad is None:
+            alpha_rad = self.inverse(position_m, check=False)
+        return np.linalg.cond(self.jacobian(position_m, alpha_rad))
+
+    # -- workspace checks ----------------------------------------------------------------------
+    def check(self, position_m: np.ndarray, alpha_rad: np.ndarray) -> None:
+        """Refuse poses above the base plane or near a singularity (cond(J) > max_condition)."""
+        p = np.asarray(position_m, float)
+        if np.any(p[..., 2] <= 0.0):
+            index = np.argwhere(p[..., 2] <= 0.0)[0]
+            point = p[tuple(index)] if p.ndim > 1 else p
+            raise WorkspaceError(f"point {_fmt_mm(point)} is outside the workspace: it is not below the base plane (z must be > 0, along gravity)")
+        cond = np.atleast_1d(self.condition_number(p, alpha_rad))
+        if np.any(~(cond <= self.max_condition)):
+            k = int(np.argmax(np.where(np.isfinite(cond), cond, np.inf)))
+            point = p.reshape(-1, 3)[k]
+            raise WorkspaceError(
+                f"point {_fmt_mm(point)} is too close to a singularity: Jacobian condition number "
+                f"{cond.reshape(-1)[k]:.3g} exceeds {self.max_condition:g}"
+            )
+
+
+def _fmt_mm(p: np.ndarray) -> str:
+    p = np.asarray(p, float).reshape(-1)[:3] * 1e3
+    return "(" + ", ".join(f"{v:.1f}" for v in p) + ") mm"
+
+
+def _fmt_deg(a: np.ndarray) -> str:
+    a = np.degrees(np.asarray(a, float).reshape(-1)[:3])
+    return "(" + ", ".join(f"{v:.2f}" for v in a) + ") deg"
+
+
+def home_position_m() -> np.ndarray:
+    """The home pose of the authors' planner, (0, 0, 360) mm in Σ."""
+    return np.array([0.0, 0.0, 0.360])
+
+
