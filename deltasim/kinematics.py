@@ -24,8 +24,8 @@ from deltasim.errors import WorkspaceError
 from deltasim.geometry import DeltaGeometry
 
 DEFAULT_MAX_CONDITION = 50.0
-"""Largest Jacobian condition number accepted as "not near a singularity". Over the paper's
-trajectories cond(J) stays below 4; 50 keeps a wide margin while refusing poses where a chain's
+"""Largest Jacobian condition number accepted as "not near a singularity". Over the authors'
+trajectory cond(J) stays between 1.2 and 1.75; 50 keeps a wide margin while refusing poses where a chain's
 forearm is nearly aligned with its arm or the forearms are nearly coplanar."""
 
 
