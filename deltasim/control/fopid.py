@@ -1,0 +1,118 @@
+"""Fractional-order PID outer loop for computed-torque control (FOPID, Section 3.3).
+
+With CTC each joint behaves as q̈ = a; the FOPID sets (eq. 34-35)
+
+    a = q̈_d - k_p q̃ - k_i D^-λ q̃ - k_d D^μ q̃,       q̃ = q - q_d.
+
+Discrete realisation (see :mod:`deltasim.control.fractional`):
+
+* D^-λ q̃: round(λ) exact trapezoidal integrators times Oustaloup's filter for the remainder
+  (λ = 1.1 → ∫ · s^-0.1), Tustin-discretised.
+* D^μ q̃, selected by ``derivative_input``:
+
+  - ``"error"`` (default, eq. 35 and Fig. 7 as printed: the FOPID block sees only e = q̃):
+    Oustaloup's filter for s^μ acts on q̃ itself. The filter's gain levels off at
+    ω_h^μ above its band (at Nyquist after Tustin), so position noise is amplified by up to
+    k_d ω_h^μ. For μ ≥ 1 the integer part is taken from the measured rate
+    (D^μ q̃ = D^(μ-1) q̃̇), as in ``"rate"``.
+  - ``"rate"``: D^(μ-1) acts on the measured velocity error q̃̇ (μ = 0.88 → s^-0.12 of q̃̇);
+    the derivative's integer part is then exact and the signal path is the IOPID's.
+
+References
+----------
+Angel & Viola (2018), eq. (34)-(37), Fig. 7.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from deltasim.control.fractional import (
+    DiscreteStateSpace,
+    OustaloupSpec,
+    StateSpaceBank,
+    fractional_operator_ss,
+)
+from deltasim.control.gains import FOPIDGains
+
+__all__ = ["FOPIDController", "DERIVATIVE_INPUTS"]
+
+DERIVATIVE_INPUTS = ("error", "rate")
+"""Valid values of ``derivative_input``: which signal the D^μ term acts on."""
+
+
+class FOPIDController:
+    """FOPID outer loop (eq. 35) for three CTC-linearised joints at a fixed control period.
+
+    Parameters
+    ----------
+    gains : FOPIDGains
+        k_p, k_i, k_d, λ (integral order, > 0), μ (derivative order, > 0).
+    dt_s : float
+        Control period.
+    derivative_input : {"error", "rate"}
+        Signal the D^μ term acts on; see the module docstring. Default ``"error"`` (eq. 35).
+    operator_spec : OustaloupSpec
+        Band and order of the fractional filters.
+    n_joints : int
+        Number of joints.
+
+    Notes
+    -----
+    The whole controller (q̃, q̃̇) → k_p q̃ + k_i D^-λ q̃ + k_d D^μ q̃ is one two-input discrete
+    LTI system (about 40 states with the defaults) run by
+    :class:`~deltasim.control.fractional.StateSpaceBank`: one small matmul per step.
+    """
+
+    def __init__(
+        self,
+        gains: FOPIDGains,
+        dt_s: float = 0.001,
+        derivative_input: str = "error",
+        operator_spec: OustaloupSpec = OustaloupSpec(),
+        n_joints: int = 3,
+    ):
+        if not dt_s > 0.0:
+            raise ValueError(f"dt_s must be positive, got {dt_s}")
+        if derivative_input not in DERIVATIVE_INPUTS:
+            raise ValueError(
+                f"derivative_input must be one of {', '.join(DERIVATIVE_INPUTS)}, got {derivative_input!r}"
+            )
+        if not gains.lam > 0.0 or not gains.mu > 0.0:
+            raise ValueError(f"FOPID orders must be positive, got lam={gains.lam}, mu={gains.mu}")
+        if gains.mu >= 2.0:
+            raise ValueError(f"FOPID derivative order must be below 2, got mu={gains.mu}")
+        self.gains = gains
+        self.dt_s = float(dt_s)
+        self.derivative_input = derivative_input
+        self.operator_spec = operator_spec
+        proportional = DiscreteStateSpace.gain(gains.kp, dt_s).with_input(0, 2)
+        integral = (
+            fractional_operator_ss(-gains.lam, dt_s, operator_spec).scaled(gains.ki).with_input(0, 2)
+        )
+        if derivative_input == "error" and gains.mu < 1.0:
+            derivative = fractional_operator_ss(gains.mu, dt_s, operator_spec).with_input(0, 2)
+        else:
+            derivative = fractional_operator_ss(gains.mu - 1.0, dt_s, operator_spec).with_input(1, 2)
+        self.system = proportional.parallel(integral).parallel(derivative.scaled(gains.kd))
+        self._bank = StateSpaceBank(self.system, n_joints)
+
+    def reset(self) -> None:
+        """Clear all filter and integrator states (start of a run)."""
+        self._bank.reset()
+
+    def acceleration(
+        self, error_rad: np.ndarray, error_rate_rad_s: np.ndarray, alpha_ddot_ref_rad_s2: np.ndarray
+    ) -> np.ndarray:
+        """Outer-loop acceleration a (rad/s², eq. 35) for one control period.
+
+        Parameters
+        ----------
+        error_rad : (n_joints,) array
+            q̃ = q - q_d.
+        error_rate_rad_s : (n_joints,) array
+            q̃̇ = q̇ - q̇_d (measured; used by ``derivative_input="rate"`` or μ ≥ 1).
+        alpha_ddot_ref_rad_s2 : (n_joints,) array
+            q̈_d.
+        """
+        return alpha_ddot_ref_rad_s2 - self._bank.step(error_rad, error_rate_rad_s)

@@ -1,0 +1,201 @@
+"""Controller gains as data: IOPID and FOPID gain sets, their JSON files and presets.
+
+Presets (``source`` of :func:`load_gains`):
+
+* ``paper``: Table 4 of the paper (``data/gains/paper.json``). FOPID k_p 2861, k_i 10500,
+  k_d 350, λ 1.1, μ 0.88; IOPID k_p 6480, k_i 3200, k_d 160. Table 4 prints k_d = 160 although
+  eq. (33) with ζ = 1, ω_n = 80 rad/s, β = 0.5 gives 160.5; the preset keeps Table 4's 160.
+* ``tuned``: this project's FOPID from :func:`deltasim.control.tuning.tune_fopid` and the IOPID
+  of eq. (33) exactly (k_d 160.5), written by ``deltasim tune --write`` to
+  ``data/gains/tuned.json``.
+* any other string: a path to a JSON file in the same format.
+
+File format: ``{"fopid": {"kp": .., "ki": .., "kd": .., "lam": .., "mu": ..},
+"iopid": {"kp": .., "ki": .., "kd": ..}, "note": ".."}`` (either controller may be absent).
+
+References
+----------
+Angel & Viola (2018), eq. (33), Table 4.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Union
+
+from deltasim.errors import ConfigError
+
+__all__ = [
+    "IOPIDGains",
+    "FOPIDGains",
+    "Gains",
+    "GAINS_DIR",
+    "PRESETS",
+    "CONTROLLERS",
+    "load_gains",
+    "load_gains_file",
+    "save_gains_file",
+    "make_controller",
+]
+
+GAINS_DIR = Path(__file__).resolve().parents[2] / "data" / "gains"
+"""Folder of the preset gain files."""
+
+PRESETS = ("paper", "tuned")
+"""Named gain sources; anything else is read as a path."""
+
+CONTROLLERS = ("fopid", "iopid")
+"""Controller names understood by :func:`load_gains` and :func:`make_controller`."""
+
+
+def _check_finite_positive(name: str, **values: float) -> None:
+    for key, value in values.items():
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
+            raise ConfigError(f"{name} gain {key} must be a finite non-negative number, got {value!r}")
+
+
+@dataclass(frozen=True)
+class IOPIDGains:
+    """Gains of the integer-order PID of eq. (28): k_p (1/s²), k_i (1/s³), k_d (1/s)."""
+
+    kp: float
+    ki: float
+    kd: float
+
+    def __post_init__(self) -> None:
+        _check_finite_positive("IOPID", kp=self.kp, ki=self.ki, kd=self.kd)
+
+    @classmethod
+    def from_pole_placement(cls, zeta: float, omega_n_rad_s: float, beta_rad_s: float) -> "IOPIDGains":
+        """Gains placing the closed-loop poles of eq. (30) at (s + β)(s² + 2ζω_n s + ω_n²) (eq. 33).
+
+        k_p = ω_n² + 2βζω_n, k_i = βω_n², k_d = 2ζω_n + β.
+        """
+        if not (zeta > 0 and omega_n_rad_s > 0 and beta_rad_s > 0):
+            raise ConfigError(
+                f"pole placement needs zeta, omega_n, beta > 0, got {zeta}, {omega_n_rad_s}, {beta_rad_s}"
+            )
+        w, b = float(omega_n_rad_s), float(beta_rad_s)
+        return cls(kp=w * w + 2.0 * b * zeta * w, ki=b * w * w, kd=2.0 * zeta * w + b)
+
+
+@dataclass(frozen=True)
+class FOPIDGains:
+    """Gains of the FOPID of eq. (34)-(35): C(s) = k_p + k_i s^-λ + k_d s^μ."""
+
+    kp: float
+    ki: float
+    kd: float
+    lam: float
+    mu: float
+
+    def __post_init__(self) -> None:
+        _check_finite_positive("FOPID", kp=self.kp, ki=self.ki, kd=self.kd, lam=self.lam, mu=self.mu)
+        if not (0.0 < self.lam < 2.0 and 0.0 < self.mu < 2.0):
+            raise ConfigError(f"FOPID orders must lie in (0, 2), got lam={self.lam}, mu={self.mu}")
+
+
+Gains = Union[IOPIDGains, FOPIDGains]
+_GAIN_TYPES = {"fopid": FOPIDGains, "iopid": IOPIDGains}
+
+
+def _check_controller(controller: str) -> str:
+    if controller not in CONTROLLERS:
+        raise ConfigError(f"unknown controller {controller!r}; choose one of: {', '.join(CONTROLLERS)}")
+    return controller
+
+
+def _gains_from_dict(controller: str, entry: Any, origin: str) -> Gains:
+    cls = _GAIN_TYPES[controller]
+    fields = list(cls.__dataclass_fields__)
+    if not isinstance(entry, dict):
+        raise ConfigError(f"{origin}: '{controller}' must be an object with keys {', '.join(fields)}")
+    missing = [f for f in fields if f not in entry]
+    extra = [k for k in entry if k not in fields]
+    if missing or extra:
+        raise ConfigError(
+            f"{origin}: '{controller}' needs exactly keys {', '.join(fields)}"
+            + (f"; missing {', '.join(missing)}" if missing else "")
+            + (f"; unexpected {', '.join(extra)}" if extra else "")
+        )
+    return cls(**{f: float(entry[f]) for f in fields})
+
+
+def load_gains_file(path: Union[str, Path]) -> dict[str, Gains]:
+    """All gain sets in a gains JSON file, keyed by controller name."""
+    path = Path(path)
+    try:
+        document = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"gains file not found: {path}") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"cannot read gains file {path}: {exc}") from None
+    if not isinstance(document, dict):
+        raise ConfigError(f"{path}: a gains file must be a JSON object")
+    return {name: _gains_from_dict(name, document[name], str(path)) for name in CONTROLLERS if name in document}
+
+
+def save_gains_file(path: Union[str, Path], gains: dict[str, Gains], note: str = "") -> Path:
+    """Write gain sets (keyed by controller name) to a gains JSON file; returns the path."""
+    document: dict[str, Any] = {}
+    for name, value in gains.items():
+        _check_controller(name)
+        if not isinstance(value, _GAIN_TYPES[name]):
+            raise ConfigError(f"gains for {name} must be {_GAIN_TYPES[name].__name__}, got {type(value).__name__}")
+        document[name] = asdict(value)
+    if note:
+        document["note"] = note
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(document, indent=2) + "\n")
+    return path
+
+
+def load_gains(controller: str, source: str = "paper") -> Gains:
+    """Gains for ``controller`` ("fopid" | "iopid") from a preset ("paper" | "tuned") or a JSON path.
+
+    Raises
+    ------
+    ConfigError
+        Unknown controller, missing file, or a file without that controller's gains.
+    """
+    _check_controller(controller)
+    path = GAINS_DIR / f"{source}.json" if source in PRESETS else Path(source)
+    if source not in PRESETS and not path.is_file():
+        raise ConfigError(
+            f"unknown gains source {source!r}; choose one of: {', '.join(PRESETS)}, or a path to a JSON file"
+        )
+    sets = load_gains_file(path)
+    if controller not in sets:
+        raise ConfigError(f"{path} has no '{controller}' gains (it has: {', '.join(sets) or 'none'})")
+    return sets[controller]
+
+
+def make_controller(controller: str, gains: Gains, dt_s: float = 0.001, **options: Any):
+    """Build the joint controller ("fopid" | "iopid") with ``gains`` at control period ``dt_s``.
+
+    ``options`` go to the controller's constructor (FOPID: ``derivative_input``,
+    ``operator_spec``). Returns an object satisfying :class:`deltasim.control.JointController`.
+    """
+    _check_controller(controller)
+    if not isinstance(gains, _GAIN_TYPES[controller]):
+        raise ConfigError(
+            f"{controller} needs {_GAIN_TYPES[controller].__name__}, got {type(gains).__name__}"
+        )
+    try:
+        if controller == "iopid":
+            from deltasim.control.pid import IOPIDController
+
+            return IOPIDController(gains, dt_s=dt_s, **options)
+        from deltasim.control.fopid import FOPIDController
+
+        return FOPIDController(gains, dt_s=dt_s, **options)
+    except TypeError as exc:
+        raise ConfigError(f"bad option for {controller}: {exc}") from None
+    except ValueError as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise ConfigError(str(exc)) from None
