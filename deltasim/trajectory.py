@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -110,12 +111,12 @@ class TrajectorySpec:
             raise TrajectoryError(f"{where}: waypoint {bad} {_fmt_mm(w[bad])} is not finite")
         for key in ("speed_m_s", "blend_s"):
             value = getattr(self, key)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            if not (_is_number(value) and value > 0):
                 raise TrajectoryError(f"{where}: {key} must be a positive number, got {value!r}")
-        if not (isinstance(self.start_time_s, (int, float)) and math.isfinite(self.start_time_s) and self.start_time_s >= 0):
+        if not (_is_number(self.start_time_s) and self.start_time_s >= 0):
             raise TrajectoryError(f"{where}: start_time_s must be a number >= 0, got {self.start_time_s!r}")
         n_via = w.shape[0] - 2
-        if isinstance(self.dwell_s, (int, float)):
+        if _is_number(self.dwell_s):
             dwells = (float(self.dwell_s),) * n_via
         else:
             try:
@@ -426,7 +427,7 @@ def validate(spec: TrajectorySpec, kinematics: DeltaKinematics, spacing_m: float
 
 
 # -- joint-space reference ------------------------------------------------------------------------
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class JointReference:
     """The reference the 1 kHz loop tracks, precomputed on a fixed time grid (read-only arrays).
 
@@ -468,11 +469,11 @@ def joint_reference(
     TrajectoryError
         If the trajectory leaves the workspace, or dt_s / duration_s are not positive.
     """
-    if not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s) and dt_s > 0):
+    if not (_is_number(dt_s) and dt_s > 0):
         raise TrajectoryError(f"dt_s must be a positive number, got {dt_s!r}")
     if duration_s is None:
         duration_s = spec.duration_s
-    if not (isinstance(duration_s, (int, float)) and math.isfinite(duration_s) and duration_s >= 0):
+    if not (_is_number(duration_s) and duration_s >= 0):
         raise TrajectoryError(f"duration_s must be a number >= 0, got {duration_s!r}")
     validate(spec, kinematics)
     # Tolerance so that a duration that is a whole number of steps does not gain an extra sample.
@@ -494,7 +495,7 @@ def joint_reference(
 
 # -- formatting -----------------------------------------------------------------------------------
 def _is_number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _fmt_mm(p) -> str:
