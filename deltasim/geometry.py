@@ -55,13 +55,14 @@ class DeltaGeometry:
     parallelogram_width_m: float = 0.060
     """Distance between the two rods of one forearm (the parallelogram's short side)."""
 
-    arm_mass_kg: float = 0.1052
+    arm_mass_kg: float = 0.0858
     """m_a: one arm's mass (beam + elbow bar); chosen with the rod mass so that θ5 = 0.2534 N·m."""
     rod_mass_kg: float = 0.045
     """Mass of one forearm rod (a forearm has two); a 8 mm carbon rod of 0.56 m."""
-    platform_mass_kg: float = 2.23
-    """m_mp: mobile platform mass; chosen so the holding torque at home is the authors' ≈1.95 N·m."""
-    motor_inertia_kgm2: float = 0.0637
+    platform_mass_kg: float = 1.865
+    """m_mp: mobile platform mass; with the rods' platform-side halves it makes 2.0 kg, which gives
+    the authors' holding torque at home (1.95 N·m) and RMS gravity torques of 2.1-2.8 N·m along T3."""
+    motor_inertia_kgm2: float = 0.0632
     """I_m: motor + gearbox inertia reflected to the shoulder (MuJoCo `armature`), chosen so that
     θ1 = I_m + I_arm + m_b L_a² = 0.0693 kg·m²."""
     joint_damping_nms: float = 0.0
@@ -71,7 +72,7 @@ class DeltaGeometry:
     """Arm beam cross-section (height along the hinge axis, thickness); shapes the arm mesh."""
     rod_radius_m: float = 0.004
     """Forearm rod radius; shapes the rod mesh."""
-    platform_thickness_m: float = 0.012
+    platform_thickness_m: float = 0.016
     """Platform plate thickness; shapes the platform mesh."""
     base_height_m: float = 1.0
     """Height of the base frame Σ above MuJoCo's floor (world z up)."""
@@ -135,9 +136,9 @@ class DeltaGeometry:
         return np.array([-math.sin(phi), math.cos(phi), 0.0])
 
     @property
-    def forearm_mass_kg(self) -> float:
-        """m_b as used in eq. (14)-(15) and (20): the two rods of one forearm."""
-        return 2.0 * self.rod_mass_kg
+    def forearm_end_mass_kg(self) -> float:
+        """m_b as read in eq. (14)-(15) and (20): half of one forearm (two rods), lumped at each end."""
+        return self.rod_mass_kg
 
     # -- configuration as data ----------------------------------------------------------------
     def to_dict(self) -> dict:

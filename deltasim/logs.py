@@ -1,0 +1,896 @@
+"""MCAP run logs: one message per control step on `/reference`, `/state` and `/control`.
+
+A run log is an MCAP file (https://mcap.dev) with JSON messages on JSON-schema channels, so any
+MCAP tool (the `mcap` CLI, Foxglove, the `mcap` Python package) can open it. The format, the
+units and the frames are described in ``docs/log-format.md``; this module owns them.
+
+Writing is on the 1 kHz loop's critical path, so `RunLogWriter` does not go through
+`mcap.writer.Writer.add_message` (measured 4.7 us per message on this machine, 14 us for a
+step's three). It packs each Message record itself into the open chunk (about 1.5 us a
+message including the orjson encoding) and uses the `mcap` package's record classes for every
+other record (header, schemas, channels, chunks, indexes, metadata, statistics, summary,
+footer), so the file is a standard indexed, chunked MCAP. Chunks are closed and the file
+flushed every `flush_period_s` of simulated time (or `chunk_size` bytes), so a killed process
+loses at most that much of the run; the reader parses the file record by record and keeps
+everything before a cut.
+
+References
+----------
+MCAP format specification, https://mcap.dev/spec
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import zlib
+from array import array
+from dataclasses import dataclass, field
+from io import BytesIO
+from functools import lru_cache
+from importlib.metadata import PackageNotFoundError, version
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import orjson
+from mcap.data_stream import ReadDataStream, RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Message,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+from mcap.stream_reader import breakup_chunk
+
+from deltasim.errors import LogError
+
+try:  # zstd is the default; the `mcap` package reads it only with `zstandard` installed
+    import zstandard
+except ImportError:  # pragma: no cover - exercised only on machines without zstandard
+    zstandard = None
+try:
+    import lz4.frame as lz4_frame
+except ImportError:  # pragma: no cover
+    lz4_frame = None
+
+__all__ = [
+    "REFERENCE_TOPIC",
+    "STATE_TOPIC",
+    "CONTROL_TOPIC",
+    "METADATA_TOPIC",
+    "METADATA_NAME",
+    "STATUS_NAME",
+    "CHANNEL_SCHEMAS",
+    "RunLogWriter",
+    "RunLog",
+    "read_run",
+    "read_channel",
+    "list_channels",
+]
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+REFERENCE_TOPIC = "/reference"
+STATE_TOPIC = "/state"
+CONTROL_TOPIC = "/control"
+METADATA_TOPIC = "/metadata"
+METADATA_NAME = "deltasim"
+STATUS_NAME = "deltasim.status"
+
+_NS_PER_S = 1_000_000_000
+
+
+def _vec3(description: str) -> dict:
+    # "null" because JSON has no NaN/Infinity: a non-finite value is written as null
+    # (orjson's behaviour) and read back as NaN.
+    return {
+        "type": "array",
+        "items": {"type": ["number", "null"]},
+        "minItems": 3,
+        "maxItems": 3,
+        "description": description,
+    }
+
+
+def _scalar(description: str) -> dict:
+    return {"type": ["number", "null"], "description": description}
+
+
+def _object_schema(title: str, description: str, properties: dict) -> dict:
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": title,
+        "description": description,
+        "type": "object",
+        "properties": properties,
+        "required": list(properties),
+    }
+
+
+#: topic -> (schema name, JSON schema) of the four channels every run log has. Positions are in
+#: the paper's base frame Sigma (origin at the centre of the fixed base, z along gravity), joint
+#: angles positive downward, joint order alpha1, alpha2, alpha3 (arms at 0, 120, 240 degrees).
+CHANNEL_SCHEMAS: dict[str, tuple[str, dict]] = {
+    REFERENCE_TOPIC: (
+        "deltasim.Reference",
+        _object_schema(
+            "deltasim.Reference",
+            "Desired motion at this control step (the trajectory planner's output).",
+            {
+                "position_mm": _vec3("desired platform position in the base frame, mm"),
+                "alpha_rad": _vec3("desired joint angles alpha1..3, rad"),
+                "alpha_dot_rad_s": _vec3("desired joint velocities, rad/s"),
+                "alpha_ddot_rad_s2": _vec3("desired joint accelerations, rad/s^2"),
+            },
+        ),
+    ),
+    STATE_TOPIC: (
+        "deltasim.State",
+        _object_schema(
+            "deltasim.State",
+            "Plant state at this control step, true and as measured by the controller.",
+            {
+                "alpha_rad": _vec3("true joint angles, rad"),
+                "alpha_dot_rad_s": _vec3("true joint velocities, rad/s"),
+                "alpha_measured_rad": _vec3("joint angles the controller saw (with sensor noise), rad"),
+                "alpha_dot_measured_rad_s": _vec3("joint velocities the controller saw, rad/s"),
+                "platform_position_mm": _vec3("platform centre from the MuJoCo model, base frame, mm"),
+                "loop_closure_error_mm": _scalar("largest violation of the kinematic loop constraints, mm"),
+                "platform_tilt_deg": _scalar("rotation of the platform away from the base orientation, deg"),
+            },
+        ),
+    ),
+    CONTROL_TOPIC: (
+        "deltasim.Control",
+        _object_schema(
+            "deltasim.Control",
+            "Joint torques at this control step.",
+            {
+                "torque_nm": _vec3("commanded joint torques, N m"),
+                "disturbance_nm": _vec3("external disturbance torque added at the joints, N m"),
+            },
+        ),
+    ),
+    METADATA_TOPIC: (
+        "deltasim.Metadata",
+        {
+            "$schema": "https://json-schema.org/draft/2020-12/schema",
+            "title": "deltasim.Metadata",
+            "description": "Free-form description of the run (geometry, gains, scenario, seed, versions).",
+            "type": "object",
+        },
+    ),
+}
+
+_REQUIRED_TOPICS = (REFERENCE_TOPIC, STATE_TOPIC, CONTROL_TOPIC)
+
+# RunLog field -> (topic, JSON key, per-sample shape)
+_FIELDS: dict[str, tuple[str, str, tuple[int, ...]]] = {
+    "reference_position_mm": (REFERENCE_TOPIC, "position_mm", (3,)),
+    "reference_alpha_rad": (REFERENCE_TOPIC, "alpha_rad", (3,)),
+    "reference_alpha_dot_rad_s": (REFERENCE_TOPIC, "alpha_dot_rad_s", (3,)),
+    "reference_alpha_ddot_rad_s2": (REFERENCE_TOPIC, "alpha_ddot_rad_s2", (3,)),
+    "alpha_rad": (STATE_TOPIC, "alpha_rad", (3,)),
+    "alpha_dot_rad_s": (STATE_TOPIC, "alpha_dot_rad_s", (3,)),
+    "alpha_measured_rad": (STATE_TOPIC, "alpha_measured_rad", (3,)),
+    "alpha_dot_measured_rad_s": (STATE_TOPIC, "alpha_dot_measured_rad_s", (3,)),
+    "platform_position_mm": (STATE_TOPIC, "platform_position_mm", (3,)),
+    "loop_closure_error_mm": (STATE_TOPIC, "loop_closure_error_mm", ()),
+    "platform_tilt_deg": (STATE_TOPIC, "platform_tilt_deg", ()),
+    "torque_nm": (CONTROL_TOPIC, "torque_nm", (3,)),
+    "disturbance_nm": (CONTROL_TOPIC, "disturbance_nm", (3,)),
+}
+
+_MESSAGE_HEADER = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log, publish
+_MESSAGE_FIXED_LEN = 2 + 4 + 8 + 8
+_MESSAGE_OPCODE = int(Opcode.MESSAGE)
+_RECORD_PREFIX = struct.Struct("<BQ")
+_JSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
+_COMPRESSIONS = ("zstd", "lz4", "none")
+_KNOWN_OPCODES = {int(op) for op in Opcode}
+
+
+@lru_cache(maxsize=1)
+def _library_identifier() -> str:
+    try:
+        return f"deltasim/{version('deltasim')} mcap-python/{version('mcap')}"
+    except PackageNotFoundError:  # an uninstalled checkout
+        return "deltasim"
+
+
+def _json_default(obj: Any) -> Any:
+    # orjson serialises C-contiguous float arrays natively; views (e.g. a column slice) and
+    # numpy scalars of other kinds come here.
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
+def _dumps(obj: Any) -> bytes:
+    return orjson.dumps(obj, default=_json_default, option=_JSON_OPTIONS)
+
+
+def _encode_metadata_record(values: Mapping[str, Any]) -> dict[str, str]:
+    # MCAP metadata records are str -> str maps; every value is stored as JSON text so nested
+    # objects survive and one rule (json.loads each value) decodes them all.
+    return {str(key): _dumps(value).decode() for key, value in values.items()}
+
+
+def _decode_metadata_record(values: Mapping[str, str]) -> dict[str, Any]:
+    out = {}
+    for key, text in values.items():
+        try:
+            out[key] = orjson.loads(text)
+        except orjson.JSONDecodeError:
+            out[key] = text  # written by another tool: keep the raw string
+    return out
+
+
+class RunLogWriter:
+    """Writer of one run's MCAP log, called once per control step by the closed loop.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        File to create (overwritten if it exists).
+    metadata : dict
+        JSON-serialisable description of the run (geometry, gains, scenario, seed, versions).
+        Written as the `/metadata` message at t = 0 and as the MCAP metadata record
+        ``"deltasim"`` (each top-level value as JSON text).
+    chunk_size : int, default 262144
+        Uncompressed bytes after which the open chunk is closed and written. A step's three
+        messages take about 1 kB, so the default holds about 0.26 s of a 1 kHz run.
+    flush_period_s : float, default 0.25
+        Simulated time after which the open chunk is closed, compressed, written and the file
+        flushed, whatever its size: at most this much of the run is lost if the process dies.
+    compression : {"zstd", "lz4", "none"}, default "zstd"
+        Chunk compression. zstd runs at level 1 (about 2.5 us per step here, ~4x smaller).
+
+    Notes
+    -----
+    Flushing hands the bytes to the operating system (survives a killed process) but does not
+    fsync (a power cut can still lose the tail). Times are stored as integer nanoseconds
+    (log_time = publish_time = round(time_s * 1e9)). Array arguments are checked for length 3
+    on the first step only, to keep the per-step cost down.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        metadata: Mapping[str, Any],
+        chunk_size: int = 256 * 1024,
+        flush_period_s: float = 0.25,
+        compression: str = "zstd",
+    ):
+        if not isinstance(metadata, Mapping):
+            raise LogError(f"metadata must be a dict, got {type(metadata).__name__}")
+        if chunk_size <= 0:
+            raise LogError(f"chunk_size must be positive, got {chunk_size}")
+        if not flush_period_s > 0:
+            raise LogError(f"flush_period_s must be positive, got {flush_period_s}")
+        if compression not in _COMPRESSIONS:
+            raise LogError(f"compression must be one of {_COMPRESSIONS}, got {compression!r}")
+        if compression == "zstd" and zstandard is None:
+            raise LogError("compression 'zstd' needs the zstandard package; use 'lz4' or 'none'")
+        if compression == "lz4" and lz4_frame is None:
+            raise LogError("compression 'lz4' needs the lz4 package; use 'zstd' or 'none'")
+        try:
+            metadata_json = _dumps(dict(metadata))
+            metadata_record = _encode_metadata_record(metadata)
+        except TypeError as exc:
+            raise LogError(f"metadata is not JSON-serialisable: {exc}") from None
+
+        self.path = os.fspath(path)
+        self._compression = compression
+        self._compress = (
+            zstandard.ZstdCompressor(level=1).compress if compression == "zstd"
+            else lz4_frame.compress if compression == "lz4"
+            else None
+        )
+        self._chunk_size = int(chunk_size)
+        self._flush_period_ns = int(round(flush_period_s * _NS_PER_S))
+        self._deadline_ns = self._flush_period_ns
+        self._stream = open(self.path, "wb")
+        self._closed = False
+        self._schemas: dict[int, Schema] = {}
+        self._channels: dict[int, Channel] = {}
+        self._chunk = bytearray()
+        self._indexes: dict[int, array] = {}  # channel id -> interleaved (log_time, offset)
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._message_counts: dict[int, int] = {}
+        self._start_ns: int | None = None
+        self._end_ns = 0
+        self._metadata_count = 0
+        self._step = 0
+        self._last_time_s = 0.0
+        self._checked = False
+
+        self._stream.write(MCAP_MAGIC)
+        self._write_record(Header(profile="", library=_library_identifier()))
+        ids = {topic: self.add_channel(topic, name, schema)
+               for topic, (name, schema) in CHANNEL_SCHEMAS.items()}
+        self._reference_id = ids[REFERENCE_TOPIC]
+        self._state_id = ids[STATE_TOPIC]
+        self._control_id = ids[CONTROL_TOPIC]
+        self._add_metadata(METADATA_NAME, metadata_record)
+        self.write_message(ids[METADATA_TOPIC], 0.0, metadata_json)
+        self._stream.flush()
+        self._reference_index = self._indexes.setdefault(self._reference_id, array("Q"))
+        self._state_index = self._indexes.setdefault(self._state_id, array("Q"))
+        self._control_index = self._indexes.setdefault(self._control_id, array("Q"))
+
+    # -- context manager -------------------------------------------------------------------
+    def __enter__(self) -> "RunLogWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close(complete=True)
+        else:
+            self.close(complete=False, reason=f"{exc_type.__name__}: {exc}")
+
+    # -- public API ------------------------------------------------------------------------
+    def add_channel(self, topic: str, schema_name: str, json_schema: Mapping[str, Any]) -> int:
+        """Register a JSON channel with a JSON schema; returns its id for `write_message`.
+
+        Used for the four built-in channels and for later ones (e.g. Foxglove's
+        ``foxglove.FrameTransforms`` or ``foxglove.SceneUpdate`` JSON schemas).
+        """
+        self._check_open()
+        if any(ch.topic == topic for ch in self._channels.values()):
+            raise LogError(f"channel {topic!r} is already registered")
+        schema_id = len(self._schemas) + 1
+        schema = Schema(id=schema_id, name=schema_name, encoding="jsonschema",
+                        data=_dumps(dict(json_schema)))
+        self._schemas[schema_id] = schema
+        channel_id = len(self._channels) + 1
+        channel = Channel(id=channel_id, topic=topic, message_encoding="json",
+                          schema_id=schema_id, metadata={})
+        self._channels[channel_id] = channel
+        self._message_counts[channel_id] = 0
+        # Written outside chunks, straight to the file, so that a log cut anywhere after the
+        # header still declares every channel whose messages it holds.
+        self._write_record(schema)
+        self._write_record(channel)
+        return channel_id
+
+    def write_message(self, channel_id: int, time_s: float, payload: Mapping[str, Any] | bytes) -> None:
+        """Append one message (a dict, or already-encoded JSON bytes) at simulation time `time_s`."""
+        self._check_open()
+        if channel_id not in self._channels:
+            raise LogError(f"unknown channel id {channel_id}")
+        if not time_s >= 0.0:
+            raise LogError(f"time_s must be a non-negative number, got {time_s}")
+        data = payload if isinstance(payload, (bytes, bytearray)) else _dumps(payload)
+        t = int(time_s * _NS_PER_S + 0.5)
+        chunk = self._chunk
+        index = self._indexes.get(channel_id)
+        if index is None:
+            index = self._indexes[channel_id] = array("Q")
+        index.append(t)
+        index.append(len(chunk))
+        chunk += _MESSAGE_HEADER.pack(Opcode.MESSAGE, _MESSAGE_FIXED_LEN + len(data),
+                                      channel_id, 0, t, t)
+        chunk += data
+        if len(chunk) >= self._chunk_size or t >= self._deadline_ns:
+            self._finish_chunk(t)
+
+    def write_step(
+        self,
+        time_s: float,
+        position_ref_mm: Sequence[float],
+        alpha_ref_rad: Sequence[float],
+        alpha_dot_ref_rad_s: Sequence[float],
+        alpha_ddot_ref_rad_s2: Sequence[float],
+        alpha_rad: Sequence[float],
+        alpha_dot_rad_s: Sequence[float],
+        alpha_measured_rad: Sequence[float],
+        alpha_dot_measured_rad_s: Sequence[float],
+        platform_position_mm: Sequence[float],
+        loop_closure_error_mm: float,
+        platform_tilt_deg: float,
+        torque_nm: Sequence[float],
+        disturbance_nm: Sequence[float],
+    ) -> None:
+        """Log one control step: a `/reference`, a `/state` and a `/control` message at `time_s`.
+
+        Array arguments are length-3 sequences or numpy arrays of floats (joint order
+        alpha1..3, positions in the base frame). Values are encoded immediately, so the caller
+        may reuse its buffers.
+        """
+        if self._closed:
+            raise LogError(f"{self.path}: write_step after close")
+        if not time_s >= 0.0:
+            raise LogError(f"time_s must be a non-negative number, got {time_s}")
+        if not self._checked:
+            self._check_step_shapes(locals())
+        t = int(time_s * _NS_PER_S + 0.5)
+        seq = self._step
+        dumps = orjson.dumps
+        try:
+            # Fast path for numpy arrays: tolist() then orjson's list encoder is about twice
+            # as fast as orjson's own numpy encoder for 3-element arrays.
+            ref = dumps({"position_mm": position_ref_mm.tolist(),
+                         "alpha_rad": alpha_ref_rad.tolist(),
+                         "alpha_dot_rad_s": alpha_dot_ref_rad_s.tolist(),
+                         "alpha_ddot_rad_s2": alpha_ddot_ref_rad_s2.tolist()})
+            state = dumps({"alpha_rad": alpha_rad.tolist(),
+                           "alpha_dot_rad_s": alpha_dot_rad_s.tolist(),
+                           "alpha_measured_rad": alpha_measured_rad.tolist(),
+                           "alpha_dot_measured_rad_s": alpha_dot_measured_rad_s.tolist(),
+                           "platform_position_mm": platform_position_mm.tolist(),
+                           "loop_closure_error_mm": loop_closure_error_mm,
+                           "platform_tilt_deg": platform_tilt_deg},
+                          option=_JSON_OPTIONS)
+            control = dumps({"torque_nm": torque_nm.tolist(),
+                             "disturbance_nm": disturbance_nm.tolist()})
+        except AttributeError:  # lists or tuples
+            ref = dumps({"position_mm": position_ref_mm, "alpha_rad": alpha_ref_rad,
+                         "alpha_dot_rad_s": alpha_dot_ref_rad_s,
+                         "alpha_ddot_rad_s2": alpha_ddot_ref_rad_s2},
+                        default=_json_default, option=_JSON_OPTIONS)
+            state = dumps({"alpha_rad": alpha_rad, "alpha_dot_rad_s": alpha_dot_rad_s,
+                           "alpha_measured_rad": alpha_measured_rad,
+                           "alpha_dot_measured_rad_s": alpha_dot_measured_rad_s,
+                           "platform_position_mm": platform_position_mm,
+                           "loop_closure_error_mm": loop_closure_error_mm,
+                           "platform_tilt_deg": platform_tilt_deg},
+                          default=_json_default, option=_JSON_OPTIONS)
+            control = dumps({"torque_nm": torque_nm, "disturbance_nm": disturbance_nm},
+                            default=_json_default, option=_JSON_OPTIONS)
+        chunk = self._chunk
+        pack = _MESSAGE_HEADER.pack
+        # Unrolled: one MCAP Message record per channel, indexed by (log_time, chunk offset).
+        index = self._reference_index
+        index.append(t)
+        index.append(len(chunk))
+        chunk += pack(_MESSAGE_OPCODE, _MESSAGE_FIXED_LEN + len(ref), self._reference_id, seq, t, t)
+        chunk += ref
+        index = self._state_index
+        index.append(t)
+        index.append(len(chunk))
+        chunk += pack(_MESSAGE_OPCODE, _MESSAGE_FIXED_LEN + len(state), self._state_id, seq, t, t)
+        chunk += state
+        index = self._control_index
+        index.append(t)
+        index.append(len(chunk))
+        chunk += pack(_MESSAGE_OPCODE, _MESSAGE_FIXED_LEN + len(control), self._control_id, seq, t, t)
+        chunk += control
+        self._step = seq + 1
+        self._last_time_s = time_s
+        if len(chunk) >= self._chunk_size or t >= self._deadline_ns:
+            self._finish_chunk(t)
+
+    def flush(self) -> None:
+        """Close the open chunk and hand everything written so far to the operating system."""
+        self._check_open()
+        self._finish_chunk(None)
+
+    def close(self, complete: bool = True, reason: str = "") -> None:
+        """Write the status record and the summary, then close the file. Idempotent.
+
+        Parameters
+        ----------
+        complete : bool
+            False if the run stopped early (divergence, interruption); readers report it.
+        reason : str
+            Why the run stopped early (empty for a complete run).
+        """
+        if self._closed:
+            return
+        try:
+            self._finish_chunk(None, flush=False)
+            self._add_metadata(STATUS_NAME, _encode_metadata_record(
+                {"complete": bool(complete), "reason": str(reason),
+                 "end_time_s": float(self._last_time_s)}))
+            self._write_summary()
+        finally:
+            self._closed = True
+            self._stream.close()
+
+    @property
+    def steps_written(self) -> int:
+        """Number of `write_step` calls so far."""
+        return self._step
+
+    # -- internals -------------------------------------------------------------------------
+    def _check_open(self) -> None:
+        if self._closed:
+            raise LogError(f"{self.path}: writer is closed")
+
+    def _check_step_shapes(self, args: dict) -> None:
+        for name, value in args.items():
+            if name in ("self", "time_s"):
+                continue
+            if name in ("loop_closure_error_mm", "platform_tilt_deg"):
+                if np.ndim(value) != 0:
+                    raise LogError(f"write_step: {name} must be a scalar, got shape {np.shape(value)}")
+            elif np.shape(value) != (3,):
+                raise LogError(f"write_step: {name} must have 3 elements, got shape {np.shape(value)}")
+        self._checked = True
+
+    def _write_record(self, record) -> None:
+        builder = RecordBuilder()
+        record.write(builder)
+        self._stream.write(builder.end())
+
+    def _add_metadata(self, name: str, values: dict[str, str]) -> None:
+        offset = self._stream.tell()
+        builder = RecordBuilder()
+        Metadata(name=name, metadata=values).write(builder)
+        data = builder.end()
+        self._stream.write(data)
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=len(data), name=name))
+        self._metadata_count += 1
+
+    def _finish_chunk(self, trigger_ns: int | None, flush: bool = True) -> None:
+        if trigger_ns is not None:
+            self._deadline_ns = trigger_ns + self._flush_period_ns
+        chunk_data = bytes(self._chunk)
+        if chunk_data:
+            indexes = {cid: idx for cid, idx in self._indexes.items() if idx}
+            start = min(min(idx[0::2]) for idx in indexes.values())
+            end = max(max(idx[0::2]) for idx in indexes.values())
+            if self._compress is None:
+                compression, data = "", chunk_data
+            else:
+                compression, data = self._compression, self._compress(chunk_data)
+            chunk = Chunk(compression=compression, data=data, message_start_time=start,
+                          message_end_time=end, uncompressed_crc=zlib.crc32(chunk_data),
+                          uncompressed_size=len(chunk_data))
+            builder = RecordBuilder()
+            chunk.write(builder)
+            chunk_record = builder.end()
+            chunk_offset = self._stream.tell()
+            self._stream.write(chunk_record)
+            index_offset = chunk_offset + len(chunk_record)
+            index_offsets: dict[int, int] = {}
+            index_bytes = bytearray()
+            for cid, idx in indexes.items():
+                index_offsets[cid] = index_offset + len(index_bytes)
+                entries = idx.tobytes()
+                # MessageIndex: channel id, byte length of the (time, offset) array, the array
+                index_bytes += _RECORD_PREFIX.pack(Opcode.MESSAGE_INDEX, 2 + 4 + len(entries))
+                index_bytes += struct.pack("<HI", cid, len(entries)) + entries
+                self._message_counts[cid] += len(idx) // 2
+                del idx[:]
+            self._stream.write(index_bytes)
+            self._chunk_indexes.append(ChunkIndex(
+                message_start_time=start, message_end_time=end, chunk_start_offset=chunk_offset,
+                chunk_length=len(chunk_record), message_index_offsets=index_offsets,
+                message_index_length=len(index_bytes), compression=compression,
+                compressed_size=len(data), uncompressed_size=len(chunk_data)))
+            self._start_ns = start if self._start_ns is None else min(self._start_ns, start)
+            self._end_ns = max(self._end_ns, end)
+            self._chunk.clear()
+        if flush:
+            self._stream.flush()
+
+    def _write_summary(self) -> None:
+        builder = RecordBuilder()
+        DataEnd(data_section_crc=0).write(builder)
+        self._stream.write(builder.end())
+        summary_start = self._stream.tell()
+        summary = RecordBuilder()
+        offsets: list[SummaryOffset] = []
+
+        def group(opcode: Opcode, records) -> None:
+            begin = summary.count
+            for record in records:
+                record.write(summary)
+            if summary.count > begin:
+                offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + begin,
+                                             group_length=summary.count - begin))
+
+        group(Opcode.SCHEMA, self._schemas.values())
+        group(Opcode.CHANNEL, self._channels.values())
+        group(Opcode.STATISTICS, [Statistics(
+            message_count=sum(self._message_counts.values()),
+            schema_count=len(self._schemas), channel_count=len(self._channels),
+            attachment_count=0, metadata_count=self._metadata_count,
+            chunk_count=len(self._chunk_indexes),
+            message_start_time=self._start_ns or 0, message_end_time=self._end_ns,
+            channel_message_counts={cid: n for cid, n in self._message_counts.items() if n})])
+        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
+        group(Opcode.METADATA_INDEX, self._metadata_indexes)
+        summary_offset_start = summary_start + summary.count
+        for offset in offsets:
+            offset.write(summary)
+        summary_data = summary.end()
+        footer_fields = struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start,
+                                    summary_offset_start)
+        summary_crc = zlib.crc32(footer_fields, zlib.crc32(summary_data))
+        self._stream.write(summary_data)
+        footer = RecordBuilder()
+        Footer(summary_start=summary_start, summary_offset_start=summary_offset_start,
+               summary_crc=summary_crc).write(footer)
+        self._stream.write(footer.end())
+        self._stream.write(MCAP_MAGIC)
+
+
+# ------------------------------------------------------------------------------------------
+# Reading
+# ------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class _Scan:
+    """Everything a record-by-record pass over an MCAP file found."""
+
+    channels: dict[int, Channel]
+    schemas: dict[int, Schema]
+    messages: dict[int, list[Message]]
+    metadata: dict[str, dict[str, str]]
+    truncated_at: int | None  # byte offset of the first incomplete record, None if whole
+    has_footer: bool
+
+
+def _read_bytes(path: str | os.PathLike) -> bytes:
+    try:
+        with open(path, "rb") as f:
+            return f.read()
+    except OSError as exc:
+        raise LogError(f"{os.fspath(path)}: cannot read: {exc.strerror or exc}") from None
+
+
+def _scan(path: str | os.PathLike) -> _Scan:
+    """Parse an MCAP file record by record, stopping quietly at a cut and loudly at corruption.
+
+    A record whose declared length runs past the end of the file is a cut (a killed writer):
+    everything before it is kept. A record that is whole but does not parse (bad CRC, bad
+    compressed data, unknown opcode in the reserved range) is corruption: LogError.
+    """
+    name = os.fspath(path)
+    data = _read_bytes(path)
+    if not data:
+        raise LogError(f"{name}: empty file, not an MCAP log")
+    if not data.startswith(MCAP_MAGIC):
+        if MCAP_MAGIC.startswith(data):
+            raise LogError(f"{name}: truncated inside the MCAP magic ({len(data)} bytes)")
+        raise LogError(f"{name}: not an MCAP file (bad magic bytes)")
+    channels: dict[int, Channel] = {}
+    schemas: dict[int, Schema] = {}
+    messages: dict[int, list[Message]] = {}
+    metadata: dict[str, dict[str, str]] = {}
+    size = len(data)
+    pos = len(MCAP_MAGIC)
+    truncated_at: int | None = None
+    has_footer = False
+    seen_header = False
+    view = memoryview(data)
+
+    def add(record) -> None:
+        if isinstance(record, Message):
+            messages.setdefault(record.channel_id, []).append(record)
+        elif isinstance(record, Channel):
+            channels[record.id] = record
+        elif isinstance(record, Schema):
+            schemas[record.id] = record
+
+    while pos < size:
+        if pos + 9 > size:
+            truncated_at = pos
+            break
+        opcode, length = _RECORD_PREFIX.unpack_from(data, pos)
+        end = pos + 9 + length
+        if end > size:
+            truncated_at = pos
+            break
+        if not seen_header and opcode != Opcode.HEADER:
+            raise LogError(f"{name}: corrupted: first record is opcode {opcode:#x}, not a header")
+        if opcode < 0x80 and opcode not in _KNOWN_OPCODES:
+            raise LogError(f"{name}: corrupted: unknown record opcode {opcode:#x} at byte {pos}")
+        stream = ReadDataStream(BytesIO(view[pos + 9:end]))
+        try:
+            if opcode == Opcode.HEADER:
+                Header.read(stream)
+                seen_header = True
+            elif opcode == Opcode.CHUNK:
+                for record in breakup_chunk(Chunk.read(stream), validate_crc=True):
+                    add(record)
+            elif opcode == Opcode.MESSAGE:
+                add(Message.read(stream, length))
+            elif opcode == Opcode.CHANNEL:
+                add(Channel.read(stream))
+            elif opcode == Opcode.SCHEMA:
+                add(Schema.read(stream))
+            elif opcode == Opcode.METADATA:
+                record = Metadata.read(stream)
+                metadata[record.name] = record.metadata
+            elif opcode == Opcode.DATA_END:
+                # The summary repeats schemas and channels; nothing in it is needed.
+                pass
+            elif opcode == Opcode.FOOTER:
+                has_footer = True
+                if data[end:end + len(MCAP_MAGIC)] != MCAP_MAGIC:
+                    truncated_at = end
+                break
+        except LogError:
+            raise
+        except Exception as exc:  # struct.error, zstd errors, CRC mismatch, EndOfFile, ...
+            raise LogError(f"{name}: corrupted record (opcode {opcode:#x}) at byte {pos}: "
+                           f"{type(exc).__name__}: {exc}") from None
+        pos = end
+    else:
+        truncated_at = pos if not has_footer else None
+    if not seen_header:
+        raise LogError(f"{name}: no MCAP header: file ends after {size} bytes")
+    return _Scan(channels=channels, schemas=schemas, messages=messages, metadata=metadata,
+                 truncated_at=truncated_at, has_footer=has_footer)
+
+
+def list_channels(path: str | os.PathLike) -> dict[str, tuple[str, int]]:
+    """Map each topic of a log to (schema name, message count), for an ``--info`` view.
+
+    Works on truncated logs (counts what the file holds).
+    """
+    scan = _scan(path)
+    out = {}
+    for cid, channel in sorted(scan.channels.items()):
+        schema = scan.schemas.get(channel.schema_id)
+        out[channel.topic] = (schema.name if schema else "", len(scan.messages.get(cid, ())))
+    return out
+
+
+def _decode_payloads(name: str, topic: str, msgs: list[Message]) -> list[dict]:
+    try:
+        payloads = orjson.loads(b"[" + b",".join(m.data for m in msgs) + b"]")
+    except orjson.JSONDecodeError as exc:
+        raise LogError(f"{name}: {topic} holds a message that is not valid JSON: {exc}") from None
+    return payloads
+
+
+def read_channel(path: str | os.PathLike, topic: str) -> tuple[np.ndarray, list[dict]]:
+    """Times (s) and decoded JSON payloads of every message on `topic`, in file order."""
+    name = os.fspath(path)
+    scan = _scan(path)
+    ids = [cid for cid, ch in scan.channels.items() if ch.topic == topic]
+    if not ids:
+        raise LogError(f"{name}: no channel {topic!r} (has: {', '.join(sorted(ch.topic for ch in scan.channels.values()))})")
+    msgs = scan.messages.get(ids[0], [])
+    times = np.array([m.log_time for m in msgs], dtype=np.int64) / _NS_PER_S
+    return times, _decode_payloads(name, topic, msgs)
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class RunLog:
+    """One run read back from its MCAP log: metadata, status, and per-step arrays.
+
+    Every array has one row per logged control step, aligned on `time_s`; vectors are (N, 3)
+    in joint order alpha1..3 or base-frame x, y, z; scalars are (N,). Arrays are read-only.
+    A value that was non-finite when written (JSON null) reads back as NaN.
+
+    `complete` is True only if the writer closed the log with complete=True and the file is
+    whole; `reason` says why not otherwise.
+    """
+
+    path: str
+    metadata: dict
+    complete: bool
+    reason: str
+    end_time_s: float | None
+    time_s: np.ndarray
+    reference_position_mm: np.ndarray
+    reference_alpha_rad: np.ndarray
+    reference_alpha_dot_rad_s: np.ndarray
+    reference_alpha_ddot_rad_s2: np.ndarray
+    alpha_rad: np.ndarray
+    alpha_dot_rad_s: np.ndarray
+    alpha_measured_rad: np.ndarray
+    alpha_dot_measured_rad_s: np.ndarray
+    platform_position_mm: np.ndarray
+    loop_closure_error_mm: np.ndarray
+    platform_tilt_deg: np.ndarray
+    torque_nm: np.ndarray
+    disturbance_nm: np.ndarray
+    channels: dict = field(default_factory=dict)  # topic -> (schema name, message count)
+
+    def __len__(self) -> int:
+        return int(self.time_s.shape[0])
+
+
+def read_run(path: str | os.PathLike) -> RunLog:
+    """Read a run log written by `RunLogWriter`, whole or cut short.
+
+    Raises
+    ------
+    LogError
+        If the file is not an MCAP file, is corrupted after its header, or lacks one of the
+        `/reference`, `/state`, `/control` channels.
+    """
+    name = os.fspath(path)
+    scan = _scan(path)
+    by_topic = {ch.topic: cid for cid, ch in sorted(scan.channels.items(), reverse=True)}
+    missing = [t for t in _REQUIRED_TOPICS if t not in by_topic]
+    if missing:
+        raise LogError(f"{name}: missing required channel{'s' if len(missing) > 1 else ''} "
+                       f"{', '.join(missing)}")
+    for topic in _REQUIRED_TOPICS:
+        encoding = scan.channels[by_topic[topic]].message_encoding
+        if encoding != "json":
+            raise LogError(f"{name}: channel {topic} has message encoding {encoding!r}, expected 'json'")
+
+    times: dict[str, np.ndarray] = {}
+    payloads: dict[str, list[dict]] = {}
+    for topic in _REQUIRED_TOPICS:
+        msgs = scan.messages.get(by_topic[topic], [])
+        times[topic] = np.array([m.log_time for m in msgs], dtype=np.int64)
+        payloads[topic] = _decode_payloads(name, topic, msgs)
+
+    base = times[STATE_TOPIC]
+    if all(np.array_equal(times[t], base) for t in _REQUIRED_TOPICS):
+        rows = {t: slice(None) for t in _REQUIRED_TOPICS}
+    else:
+        # Steps are written as three consecutive messages so this only happens with a log
+        # from another writer: keep the time stamps all three channels have.
+        base = times[REFERENCE_TOPIC]
+        for t in (STATE_TOPIC, CONTROL_TOPIC):
+            base = np.intersect1d(base, times[t])
+        rows = {}
+        for t in _REQUIRED_TOPICS:
+            _, first = np.unique(times[t], return_index=True)
+            lookup = dict(zip(times[t][first].tolist(), first.tolist()))
+            rows[t] = [lookup[v] for v in base.tolist()]
+
+    arrays: dict[str, np.ndarray] = {}
+    for field_name, (topic, key, shape) in _FIELDS.items():
+        selected = payloads[topic] if isinstance(rows[topic], slice) else [payloads[topic][i] for i in rows[topic]]
+        try:
+            values = [p[key] for p in selected]
+        except (KeyError, TypeError):
+            raise LogError(f"{name}: a {topic} message lacks the field {key!r}") from None
+        try:
+            arr = np.array(values, dtype=float).reshape((len(values),) + shape)
+        except (ValueError, TypeError):
+            raise LogError(f"{name}: {topic}.{key} is not a number or a 3-vector in every message") from None
+        arrays[field_name] = _frozen(arr)
+
+    metadata: dict = {}
+    if METADATA_NAME in scan.metadata:
+        metadata = _decode_metadata_record(scan.metadata[METADATA_NAME])
+    elif METADATA_TOPIC in by_topic and scan.messages.get(by_topic[METADATA_TOPIC]):
+        metadata = orjson.loads(scan.messages[by_topic[METADATA_TOPIC]][0].data)
+
+    status = _decode_metadata_record(scan.metadata.get(STATUS_NAME, {}))
+    end_time_s = status.get("end_time_s")
+    if STATUS_NAME not in scan.metadata:
+        complete = False
+        reason = "no status record: the writer never closed the log (killed or crashed)"
+    else:
+        complete = bool(status.get("complete", False))
+        reason = str(status.get("reason", ""))
+    if scan.truncated_at is not None:
+        complete = False
+        cut = f"file truncated at byte {scan.truncated_at}"
+        reason = f"{reason}; {cut}" if reason else cut
+
+    channel_info = {}
+    for cid, channel in sorted(scan.channels.items()):
+        schema = scan.schemas.get(channel.schema_id)
+        channel_info[channel.topic] = (schema.name if schema else "", len(scan.messages.get(cid, ())))
+    return RunLog(
+        path=name,
+        metadata=metadata,
+        complete=complete,
+        reason=reason,
+        end_time_s=None if end_time_s is None else float(end_time_s),
+        time_s=_frozen(base.astype(float) / _NS_PER_S),
+        channels=channel_info,
+        **arrays,
+    )

@@ -1,0 +1,174 @@
+"""The MuJoCo plant: the delta robot as a real robot's drive would see it — torques in, sensors out.
+
+`DeltaPlant` wraps the generated MJCF (`models/delta/`) with named accessors in the paper's
+conventions (base frame Σ with z along gravity, α positive downward, torque positive when it
+lifts an arm), an optional payload rigidly fixed to the platform, and the diagnostics the tests
+and the loop need (loop-closure error, platform tilt, static holding torques, MuJoCo warnings).
+
+References
+----------
+Angel & Viola (2018), Section 2.5 (the co-simulation plant this replaces), Section 5.2 (payload).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from deltasim.geometry import PAPER_GEOMETRY, DeltaGeometry
+from deltasim.kinematics import DeltaKinematics, home_position_m
+from deltasim.modelgen import DEFAULT_MODEL_DIR, closed_chain_qpos, world_to_base
+
+PAYLOAD_RADIUS_M = 0.06
+"""Radius of the payload cylinder hung under the platform (its shape only sets its inertia)."""
+PAYLOAD_HEIGHT_M = 0.10
+
+
+def _model_with_payload(scene_path: Path, payload_kg: float) -> mujoco.MjModel:
+    """Compile the scene with a solid cylinder of `payload_kg` welded under the platform."""
+    spec = mujoco.MjSpec.from_file(str(scene_path))
+    platform = spec.body("platform")
+    # The platform frame is Σ's orientation: +z points down, so the payload hangs at +z.
+    mount_z = float(spec.site("payload_mount").pos[2])
+    body = platform.add_body(name="payload", pos=[0.0, 0.0, mount_z + PAYLOAD_HEIGHT_M / 2])
+    r, h = PAYLOAD_RADIUS_M, PAYLOAD_HEIGHT_M
+    body.mass = payload_kg
+    body.inertia = [payload_kg * (3 * r * r + h * h) / 12, payload_kg * (3 * r * r + h * h) / 12, payload_kg * r * r / 2]
+    body.explicitinertial = True
+    body.add_geom(
+        name="payload", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[r, h / 2, 0], contype=0, conaffinity=0,
+        density=0, group=2, rgba=[0.8, 0.45, 0.1, 1.0],
+    )
+    return spec.compile()
+
+
+class DeltaPlant:
+    """The simulated robot. Units: SI, paper conventions (see module docstring).
+
+    Parameters
+    ----------
+    geometry
+        Must be the geometry the model in `model_dir` was generated from (the default pair is
+        the authors' prototype and ``models/delta``).
+    payload_kg
+        Mass rigidly fixed under the platform (Section 5.2 uses 10 kg); 0 for none.
+    substeps
+        Physics steps per `step` call (the control period is ``substeps * model timestep``).
+    """
+
+    def __init__(
+        self,
+        geometry: DeltaGeometry = PAPER_GEOMETRY,
+        model_dir: str | Path = DEFAULT_MODEL_DIR,
+        payload_kg: float = 0.0,
+        substeps: int = 1,
+    ):
+        if not (math.isfinite(payload_kg) and payload_kg >= 0):
+            raise ValueError(f"payload mass must be >= 0 kg, got {payload_kg!r}")
+        if int(substeps) < 1:
+            raise ValueError(f"substeps must be >= 1, got {substeps!r}")
+        scene = Path(model_dir) / "scene.xml"
+        if not scene.exists():
+            raise FileNotFoundError(f"model not found: {scene} (run scripts/build_model.py)")
+        self.geometry = geometry
+        self.kinematics = DeltaKinematics(geometry)
+        self.payload_kg = float(payload_kg)
+        self.substeps = int(substeps)
+        self.model = _model_with_payload(scene, payload_kg) if payload_kg > 0 else mujoco.MjModel.from_xml_path(str(scene))
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self._shoulder_qpos = np.array([m.jnt_qposadr[m.joint(f"shoulder{i}").id] for i in (1, 2, 3)])
+        self._shoulder_dof = np.array([m.jnt_dofadr[m.joint(f"shoulder{i}").id] for i in (1, 2, 3)])
+        free = m.joint("platform")
+        self._platform_qpos = int(m.jnt_qposadr[free.id])
+        self._platform_dof = int(m.jnt_dofadr[free.id])
+        self._actuators = np.array([m.actuator(f"motor{i}").id for i in (1, 2, 3)])
+        self.control_period_s = m.opt.timestep * self.substeps
+        self.reset()
+
+    # -- state -----------------------------------------------------------------------------------
+    def reset(self, position_m: np.ndarray | None = None) -> None:
+        """Put the robot at rest at platform position p (Σ, m; default home) with every loop closed."""
+        p = home_position_m() if position_m is None else np.asarray(position_m, float)
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[:] = closed_chain_qpos(self.geometry, p, self.kinematics)
+        mujoco.mj_forward(self.model, self.data)
+
+    @property
+    def time_s(self) -> float:
+        """Simulation time (s)."""
+        return float(self.data.time)
+
+    def alpha_rad(self) -> np.ndarray:
+        """Joint angles α (rad, positive down), shape (3,)."""
+        return self.data.qpos[self._shoulder_qpos]
+
+    def alpha_dot_rad_s(self) -> np.ndarray:
+        """Joint velocities α̇ (rad/s), shape (3,)."""
+        return self.data.qvel[self._shoulder_dof]
+
+    def platform_position_m(self) -> np.ndarray:
+        """Platform centre in Σ (m), from MuJoCo's body pose."""
+        return world_to_base(self.geometry, self.data.qpos[self._platform_qpos : self._platform_qpos + 3])
+
+    def platform_velocity_m_s(self) -> np.ndarray:
+        """Platform centre velocity in Σ (m/s)."""
+        v = self.data.qvel[self._platform_dof : self._platform_dof + 3]
+        return np.array([v[0], -v[1], -v[2]])
+
+    def platform_tilt_rad(self) -> float:
+        """Angle (rad) between the platform's orientation and the base's (zero for a perfect delta)."""
+        q = self.data.qpos[self._platform_qpos + 3 : self._platform_qpos + 7]
+        # Relative to the base quaternion (0, 1, 0, 0): w_rel = <q, q_base> = q[1].
+        w = min(1.0, abs(float(q[1])) / math.sqrt(float(q @ q)))
+        return 2.0 * math.acos(w)
+
+    def loop_closure_error_m(self) -> float:
+        """Largest distance between a rod end and its platform joint (m), over the six loops."""
+        violation = self.data.efc_pos[: 3 * self.model.neq]
+        return float(np.sqrt(np.max(np.add.reduceat(violation * violation, np.arange(0, violation.size, 3)))))
+
+    def applied_torque_nm(self) -> np.ndarray:
+        """Torque each motor applies (N·m, positive lifting), as MuJoCo's actuator force sensor reads it."""
+        return -self.data.actuator_force[self._actuators]
+
+    # -- actuation -------------------------------------------------------------------------------
+    def step(self, torque_nm: np.ndarray) -> None:
+        """Apply motor torques (N·m, positive lifts the arm) for one control period."""
+        self.data.ctrl[self._actuators] = torque_nm
+        for _ in range(self.substeps):
+            mujoco.mj_step(self.model, self.data)
+
+    # -- diagnostics -----------------------------------------------------------------------------
+    def holding_torque_nm(self, position_m: np.ndarray) -> np.ndarray:
+        """Motor torques (N·m, positive lifting) that hold the robot at rest at p (Σ, m).
+
+        Solves the static balance of MuJoCo's own model, ``qfrc_bias = J_cᵀ λ + Bᵀ τ`` (gravity
+        in every dof, the constraint Jacobian of the six connects, the actuator moment arms), by
+        least squares; the residual is returned in `last_static_residual` as a check.
+        """
+        self.reset(position_m)
+        m, d = self.model, self.data
+        jc = np.zeros((d.nefc, m.nv))
+        if mujoco.mj_isSparse(m):
+            mujoco.mju_sparse2dense(jc, d.efc_J, d.efc_J_rownnz, d.efc_J_rowadr, d.efc_J_colind)
+        else:
+            jc[:] = d.efc_J[: d.nefc * m.nv].reshape(d.nefc, m.nv)
+        moment = np.zeros((m.nu, m.nv))
+        mujoco.mju_sparse2dense(moment, d.actuator_moment, d.moment_rownnz, d.moment_rowadr, d.moment_colind)
+        lhs = np.vstack([jc, moment[self._actuators]]).T
+        sol, *_ = np.linalg.lstsq(lhs, d.qfrc_bias, rcond=None)
+        self.last_static_residual = float(np.linalg.norm(lhs @ sol - d.qfrc_bias))
+        # ctrl τ produces generalized force moment·τ; holding needs moment·τ + J_cᵀλ = qfrc_bias.
+        return sol[-3:]
+
+    def warnings(self) -> dict[str, int]:
+        """MuJoCo warnings raised so far, by name (empty when the simulation is clean)."""
+        return {
+            mujoco.mjtWarning(i).name: int(self.data.warning[i].number)
+            for i in range(len(self.data.warning))
+            if self.data.warning[i].number > 0
+        }
