@@ -141,6 +141,8 @@ class TrajectorySpec:
         starts = self.start_time_s + np.concatenate([[0.0], np.cumsum(durations[:-1] + np.asarray(dwells))])
         object.__setattr__(self, "waypoints_m", tuple(tuple(float(c) for c in row) for row in w))
         object.__setattr__(self, "dwell_s", dwells)
+        for key in ("speed_m_s", "blend_s", "start_time_s"):
+            object.__setattr__(self, key, float(getattr(self, key)))
         object.__setattr__(self, "_lengths_m", tuple(lengths.tolist()))
         object.__setattr__(self, "_speeds_m_s", tuple(speeds.tolist()))
         object.__setattr__(self, "_durations_s", tuple(durations.tolist()))
