@@ -37,7 +37,7 @@ from deltasim.kinematics import DeltaKinematics
 PAPER_PARAMETER_NAMES = tuple(f"theta{i}" for i in range(1, 15))
 PHYSICAL_PARAMETER_NAMES = ("arm_inertia_kgm2", "arm_gravity_moment_nm", "platform_effective_mass_kg")
 FRICTION_PARAMETER_NAME = "joint_viscous_friction_nms"
-_PAPER_JOINT_COLUMNS = ((1, 2, 3, 5), (6, 7, 8, 9), (10, 11, 12, 13))  # θa θb θc θd (0-based)
+PAPER_JOINT_COLUMNS = ((1, 2, 3, 5), (6, 7, 8, 9), (10, 11, 12, 13))  # θa θb θc θd (0-based)
 _Z = np.array([0.0, 0.0, 1.0])
 
 
@@ -66,7 +66,7 @@ class PaperModel:
         y = np.zeros(alpha.shape + (14,))
         y[..., :, 0] = np.asarray(s.alpha_ddot_rad_s2, float)
         y[..., :, 4] = cos
-        for j, (ia, ib, ic, idd) in enumerate(_PAPER_JOINT_COLUMNS):
+        for j, (ia, ib, ic, idd) in enumerate(PAPER_JOINT_COLUMNS):
             y[..., j, ia] = -p_mm[..., 0] * sin[..., j]
             y[..., j, ib] = -p_mm[..., 1] * sin[..., j]
             y[..., j, ic] = p_mm[..., 2] * cos[..., j]

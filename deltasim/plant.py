@@ -27,6 +27,36 @@ PAYLOAD_RADIUS_M = 0.06
 PAYLOAD_HEIGHT_M = 0.10
 
 
+def _strided_view(array: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """A view of array[index] when the indices are evenly spaced (they are in this model)."""
+    step = int(index[1] - index[0])
+    if step > 0 and np.all(np.diff(index) == step):
+        return array[int(index[0]) : int(index[-1]) + 1 : step]
+    raise ValueError(f"indices {index} are not evenly spaced; the model layout changed")
+
+
+def platform_position_from_pose(geometry: DeltaGeometry, pose: np.ndarray) -> np.ndarray:
+    """Platform centre in Σ (m) from free-joint poses (..., 7) in MuJoCo's world."""
+    return world_to_base(geometry, np.asarray(pose)[..., :3])
+
+
+def platform_tilt_from_pose(pose: np.ndarray) -> np.ndarray:
+    """Tilt (rad) of free-joint poses (..., 7): the rotation angle relative to Σ's orientation.
+
+    Σ's world quaternion is (0, 1, 0, 0), so the relative rotation's scalar part is q·(0,1,0,0) = q_x.
+    """
+    q = np.asarray(pose)[..., 3:7]
+    w = np.minimum(1.0, np.abs(q[..., 1]) / np.linalg.norm(q, axis=-1))
+    return 2.0 * np.arccos(w)
+
+
+def loop_closure_from_violation(violation: np.ndarray) -> np.ndarray:
+    """Largest loop opening (m) from the connect constraints' violations (..., 3·n_loops)."""
+    v = np.asarray(violation)
+    v = v.reshape(v.shape[:-1] + (-1, 3))
+    return np.sqrt(np.max(np.sum(v * v, axis=-1), axis=-1))
+
+
 def _model_with_payload(scene_path: Path, payload_kg: float) -> mujoco.MjModel:
     """Compile the scene with a solid cylinder of `payload_kg` welded under the platform."""
     spec = mujoco.MjSpec.from_file(str(scene_path))
@@ -87,6 +117,7 @@ class DeltaPlant:
         self._platform_dof = int(m.jnt_dofadr[free.id])
         self._actuators = np.array([m.actuator(f"motor{i}").id for i in (1, 2, 3)])
         self.control_period_s = m.opt.timestep * self.substeps
+        self._make_views()
         self.reset()
 
     # -- state -----------------------------------------------------------------------------------
@@ -96,6 +127,11 @@ class DeltaPlant:
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[:] = closed_chain_qpos(self.geometry, p, self.kinematics)
         mujoco.mj_forward(self.model, self.data)
+        # The equality rows are the only constraints (contacts are off), so their place in MuJoCo's
+        # arena is fixed from the first forward pass on.
+        if self.data.nefc != 3 * self.model.neq:
+            raise RuntimeError(f"expected {3 * self.model.neq} constraint rows, MuJoCo has {self.data.nefc}")
+        self.loop_violation_view = self.data.efc_pos[: 3 * self.model.neq]
 
     @property
     def time_s(self) -> float:
@@ -103,16 +139,16 @@ class DeltaPlant:
         return float(self.data.time)
 
     def alpha_rad(self) -> np.ndarray:
-        """Joint angles α (rad, positive down), shape (3,)."""
-        return self.data.qpos[self._shoulder_qpos]
+        """Joint angles α (rad, positive down), shape (3,) (a copy)."""
+        return self.alpha_view.copy()
 
     def alpha_dot_rad_s(self) -> np.ndarray:
-        """Joint velocities α̇ (rad/s), shape (3,)."""
-        return self.data.qvel[self._shoulder_dof]
+        """Joint velocities α̇ (rad/s), shape (3,) (a copy)."""
+        return self.alpha_dot_view.copy()
 
     def platform_position_m(self) -> np.ndarray:
         """Platform centre in Σ (m), from MuJoCo's body pose."""
-        return world_to_base(self.geometry, self.data.qpos[self._platform_qpos : self._platform_qpos + 3])
+        return platform_position_from_pose(self.geometry, self.platform_pose_view)
 
     def platform_velocity_m_s(self) -> np.ndarray:
         """Platform centre velocity in Σ (m/s)."""
@@ -121,15 +157,22 @@ class DeltaPlant:
 
     def platform_tilt_rad(self) -> float:
         """Angle (rad) between the platform's orientation and the base's (zero for a perfect delta)."""
-        q = self.data.qpos[self._platform_qpos + 3 : self._platform_qpos + 7]
-        # Relative to the base quaternion (0, 1, 0, 0): w_rel = <q, q_base> = q[1].
-        w = min(1.0, abs(float(q[1])) / math.sqrt(float(q @ q)))
-        return 2.0 * math.acos(w)
+        return float(platform_tilt_from_pose(self.platform_pose_view))
 
     def loop_closure_error_m(self) -> float:
-        """Largest distance between a rod end and its platform joint (m), over the six loops."""
-        violation = self.data.efc_pos[: 3 * self.model.neq]
-        return float(np.sqrt(np.max(np.add.reduceat(violation * violation, np.arange(0, violation.size, 3)))))
+        """Largest distance between a rod end and its platform joint (m), over the six loops.
+
+        Read from the equality constraints' violation of the last computed state (after `step`,
+        the state at the start of that step)."""
+        return float(loop_closure_from_violation(self.loop_violation_view))
+
+    # -- zero-copy views for the 1 kHz loop (live MuJoCo memory; copy before keeping) ----------
+    def _make_views(self) -> None:
+        d = self.data
+        self.alpha_view = _strided_view(d.qpos, self._shoulder_qpos)
+        self.alpha_dot_view = _strided_view(d.qvel, self._shoulder_dof)
+        self.platform_pose_view = d.qpos[self._platform_qpos : self._platform_qpos + 7]
+        self._ctrl_view = _strided_view(d.ctrl, self._actuators)
 
     def applied_torque_nm(self) -> np.ndarray:
         """Torque each motor applies (N·m, positive lifting), as MuJoCo's actuator force sensor reads it."""
@@ -138,7 +181,7 @@ class DeltaPlant:
     # -- actuation -------------------------------------------------------------------------------
     def step(self, torque_nm: np.ndarray) -> None:
         """Apply motor torques (N·m, positive lifts the arm) for one control period."""
-        self.data.ctrl[self._actuators] = torque_nm
+        self._ctrl_view[:] = torque_nm
         for _ in range(self.substeps):
             mujoco.mj_step(self.model, self.data)
 
