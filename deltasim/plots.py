@@ -1,0 +1,90 @@
+"""Figures of one run, as in the paper's Figs. 10-13: 3D tracking, spatial error, joint error, torque.
+
+Every function takes the run's time series (the `series` dict of `simulate.RunResult`, or the
+same arrays read back from a log by `series_from_log`) and writes PNG files.
+
+References
+----------
+Angel & Viola (2018), Figs. 10-16.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+FIGURES = ("tracking", "spatial_error", "joint_error", "torque")
+
+
+def series_from_log(run) -> dict:
+    """The plotting series of a `logs.RunLog`."""
+    return dict(
+        t_s=run.time_s, reference_position_mm=run.reference_position_mm, platform_position_mm=run.platform_position_mm,
+        reference_alpha_rad=run.reference_alpha_rad, alpha_rad=run.alpha_rad, torque_nm=run.torque_nm,
+        disturbance_nm=run.disturbance_nm,
+    )
+
+
+def plot_run(series: dict, out_dir: str | Path, stem: str, title: str = "") -> list[Path]:
+    """Write `<stem>_{tracking,spatial_error,joint_error,torque}.png` into `out_dir`."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t = series["t_s"]
+    ref_p, p = series["reference_position_mm"], series["platform_position_mm"]
+    paths = []
+
+    fig = plt.figure(figsize=(6.4, 5.2))
+    ax = fig.add_subplot(projection="3d")
+    ax.plot(ref_p[:, 0], ref_p[:, 1], ref_p[:, 2], "k--", lw=1.0, label="reference")
+    ax.plot(p[:, 0], p[:, 1], p[:, 2], "C0", lw=1.2, label="platform (MuJoCo)")
+    ax.set_xlabel("x [mm]")
+    ax.set_ylabel("y [mm]")
+    ax.set_zlabel("z [mm] (along gravity)")
+    ax.invert_zaxis()
+    ax.legend(loc="upper left")
+    ax.set_title(f"{title} tracking (cf. Fig. 10)")
+    paths.append(_save(fig, out / f"{stem}_tracking.png"))
+
+    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(7, 6))
+    for i, name in enumerate("xyz"):
+        axes[i].plot(t, ref_p[:, i] - p[:, i], lw=0.8)
+        axes[i].set_ylabel(f"e_{name} [mm]")
+        axes[i].grid(alpha=0.3)
+    axes[-1].set_xlabel("t [s]")
+    axes[0].set_title(f"{title} spatial error (cf. Fig. 11)")
+    paths.append(_save(fig, out / f"{stem}_spatial_error.png"))
+
+    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(7, 6))
+    err = np.degrees(series["reference_alpha_rad"] - series["alpha_rad"])
+    for i in range(3):
+        axes[i].plot(t, err[:, i], lw=0.8)
+        axes[i].set_ylabel(f"e_α{i + 1} [deg]")
+        axes[i].grid(alpha=0.3)
+    axes[-1].set_xlabel("t [s]")
+    axes[0].set_title(f"{title} joint error (cf. Fig. 12)")
+    paths.append(_save(fig, out / f"{stem}_joint_error.png"))
+
+    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(7, 6))
+    for i in range(3):
+        axes[i].plot(t, series["torque_nm"][:, i], lw=0.8, label="motor")
+        if np.any(series["disturbance_nm"][:, i]):
+            axes[i].plot(t, series["disturbance_nm"][:, i], lw=0.6, alpha=0.7, label="disturbance")
+            axes[i].legend(loc="upper right", fontsize=7)
+        axes[i].set_ylabel(f"τ{i + 1} [N·m]")
+        axes[i].grid(alpha=0.3)
+    axes[-1].set_xlabel("t [s]")
+    axes[0].set_title(f"{title} joint torque, positive lifting (cf. Fig. 13)")
+    paths.append(_save(fig, out / f"{stem}_torque.png"))
+    return paths
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
