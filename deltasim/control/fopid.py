@@ -10,13 +10,19 @@ Discrete realisation (see :mod:`deltasim.control.fractional`):
   (λ = 1.1 → ∫ · s^-0.1), Tustin-discretised.
 * D^μ q̃, selected by ``derivative_input``:
 
-  - ``"error"`` (default, eq. 35 and Fig. 7 as printed: the FOPID block sees only e = q̃):
-    Oustaloup's filter for s^μ acts on q̃ itself. The filter's gain levels off at
-    ω_h^μ above its band (at Nyquist after Tustin), so position noise is amplified by up to
-    k_d ω_h^μ. For μ ≥ 1 the integer part is taken from the measured rate
-    (D^μ q̃ = D^(μ-1) q̃̇), as in ``"rate"``.
-  - ``"rate"``: D^(μ-1) acts on the measured velocity error q̃̇ (μ = 0.88 → s^-0.12 of q̃̇);
-    the derivative's integer part is then exact and the signal path is the IOPID's.
+  - ``"rate"`` (default): D^(μ-1) acts on the measured velocity error q̃̇ (μ = 0.88 →
+    s^-0.12 of q̃̇). The derivative's integer part is exact, the signal path is the IOPID's
+    (both controllers see the same sensors), and the term's gain stays bounded at high
+    frequency (k_d ω_h^(μ-1) → small), so the loop is stable at 1 kHz for every gain set tested.
+  - ``"error"`` (eq. 35 and Fig. 7 read literally: the FOPID block sees only e = q̃):
+    Oustaloup's filter for s^μ acts on q̃ itself. Tustin maps the filter's whole upper band to
+    just below Nyquist, where its gain is ω_h^μ; with the operators' default ω_h = 1e5 rad/s
+    that is 25 000 (μ = 0.88), and Table 4's gains then *destabilise* the sampled double
+    integrator at 1 ms. The derivative filter's upper edge is therefore capped at
+    ``derivative_band_hi_rad_s`` (default 10/dt = 1e4 rad/s at 1 ms: gain 3300 at Nyquist,
+    accuracy 0.1 dB / 2° over [0.01, 300] rad/s for μ ≤ 0.96). Position noise reaches a via this
+    term amplified by up to k_d ω_h^μ. For μ ≥ 1 the integer part is taken from the measured
+    rate (D^μ q̃ = D^(μ-1) q̃̇), as in ``"rate"``.
 
 References
 ----------
@@ -24,6 +30,9 @@ Angel & Viola (2018), eq. (34)-(37), Fig. 7.
 """
 
 from __future__ import annotations
+
+import dataclasses
+from typing import Optional
 
 import numpy as np
 
@@ -37,7 +46,7 @@ from deltasim.control.gains import FOPIDGains
 
 __all__ = ["FOPIDController", "DERIVATIVE_INPUTS"]
 
-DERIVATIVE_INPUTS = ("error", "rate")
+DERIVATIVE_INPUTS = ("rate", "error")
 """Valid values of ``derivative_input``: which signal the D^μ term acts on."""
 
 
@@ -50,10 +59,13 @@ class FOPIDController:
         k_p, k_i, k_d, λ (integral order, > 0), μ (derivative order, > 0).
     dt_s : float
         Control period.
-    derivative_input : {"error", "rate"}
-        Signal the D^μ term acts on; see the module docstring. Default ``"error"`` (eq. 35).
+    derivative_input : {"rate", "error"}
+        Signal the D^μ term acts on; see the module docstring. Default ``"rate"``.
     operator_spec : OustaloupSpec
         Band and order of the fractional filters.
+    derivative_band_hi_rad_s : float, optional
+        With ``derivative_input="error"`` only: upper band edge of the s^μ filter, capped to
+        keep its gain at Nyquist bounded. Default 10/dt_s.
     n_joints : int
         Number of joints.
 
@@ -68,8 +80,9 @@ class FOPIDController:
         self,
         gains: FOPIDGains,
         dt_s: float = 0.001,
-        derivative_input: str = "error",
+        derivative_input: str = "rate",
         operator_spec: OustaloupSpec = OustaloupSpec(),
+        derivative_band_hi_rad_s: Optional[float] = None,
         n_joints: int = 3,
     ):
         if not dt_s > 0.0:
@@ -91,7 +104,11 @@ class FOPIDController:
             fractional_operator_ss(-gains.lam, dt_s, operator_spec).scaled(gains.ki).with_input(0, 2)
         )
         if derivative_input == "error" and gains.mu < 1.0:
-            derivative = fractional_operator_ss(gains.mu, dt_s, operator_spec).with_input(0, 2)
+            band_hi = 10.0 / dt_s if derivative_band_hi_rad_s is None else float(derivative_band_hi_rad_s)
+            spec = dataclasses.replace(
+                operator_spec, band_hi_rad_s=min(operator_spec.band_hi_rad_s, band_hi)
+            )
+            derivative = fractional_operator_ss(gains.mu, dt_s, spec).with_input(0, 2)
         else:
             derivative = fractional_operator_ss(gains.mu - 1.0, dt_s, operator_spec).with_input(1, 2)
         self.system = proportional.parallel(integral).parallel(derivative.scaled(gains.kd))
