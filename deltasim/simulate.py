@@ -65,7 +65,7 @@ class RunConfig:
     parameters_source: str = "authors"
     scenario: Scenario = field(default_factory=Scenario)
     seed: int = 0
-    fopid_derivative: str = "error"
+    fopid_derivative: str = "rate"
     """Signal of the FOPID's D^μ term: ``error`` (eq. 35: D^μ of q̃) or ``rate`` (D^(μ−1) of q̃̇)."""
     dt_s: float = CONTROL_PERIOD_S
     geometry: DeltaGeometry = PAPER_GEOMETRY
@@ -186,6 +186,8 @@ def simulate(
     s_torque = np.empty((n, 3))
     s_pose = np.empty((n, 7))
     s_violation = np.empty((n, plant.loop_violation_view.size))
+    s_body_xpos = np.empty((n,) + plant.data.xpos.shape)  # world-frame body poses, for the 3D view
+    s_body_xquat = np.empty((n,) + plant.data.xquat.shape)
     s_platform = np.empty((n, 3))
     s_closure = np.empty(n)
     s_tilt = np.empty(n)
@@ -200,6 +202,7 @@ def simulate(
     controller.reset()
     alpha_v, alpha_dot_v = plant.alpha_view, plant.alpha_dot_view
     pose_v, violation_v = plant.platform_pose_view, plant.loop_violation_view
+    body_xpos_v, body_xquat_v = plant.data.xpos, plant.data.xquat
     bad_qacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
     previous_measured = alpha_v + noise[0]
     geometry = config.geometry
@@ -246,6 +249,8 @@ def simulate(
             s_pose[k] = pose_v
             plant.step(torque + disturbance[k])
             s_violation[k] = violation_v
+            s_body_xpos[k] = body_xpos_v
+            s_body_xquat[k] = body_xquat_v
             if k + 1 - block_start >= BLOCK_STEPS:
                 finish_block(k + 1)
         finish_block(n)
@@ -265,6 +270,7 @@ def simulate(
         reference_alpha_rad=ref_alpha, alpha_rad=s_alpha, reference_alpha_dot_rad_s=ref_alpha_dot,
         alpha_dot_rad_s=s_alpha_dot, alpha_measured_rad=s_meas, alpha_dot_measured_rad_s=s_meas_dot,
         torque_nm=s_torque, disturbance_nm=disturbance, loop_closure_error_mm=s_closure, platform_tilt_deg=s_tilt,
+        body_xpos_m=s_body_xpos, body_xquat=s_body_xquat,
     )
     return RunResult(config, indexes, True, "", n, time.perf_counter() - started, Path(log_path) if log_path else None, None, series)
 
