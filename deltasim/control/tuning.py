@@ -15,7 +15,10 @@ with pm = 100°, ω_c = 38.86 rad/s, M_s = M_t = -20 dB (Section 4.1) and this p
 ω_t = 10 ω_c, ω_s = ω_c / 10 (the paper gives none).
 
 Feasibility: ∠C(jω) is the argument of a sum of three vectors with arguments 0, -90λ° and
-+90μ°, so ∠C < 90μ° for every ω and k_p, k_i > 0. The phase margin is ∠C(jω_c), so
++90μ°; when λ + μ ≤ 2 they lie in one half-plane, so ∠C < 90μ° for every ω and k_p, k_i > 0.
+(For λ + μ > 2 the integral term can in principle add phase; the optimiser, searching
+λ ≤ 1.5, μ ≤ 1, found no phase margin above 90° compatible with (39)-(42) either. Imposing
+λ + μ ≤ 2 as a constraint made SLSQP stall at a far worse 45°, so it is not imposed.) The phase margin is ∠C(jω_c), so
 pm ≥ 90μ_max° cannot be met: pm = 100° needs μ > 1.11, and Table 4's μ = 0.88 caps it at 79.2°.
 As in the paper, the tuner minimises (pm - pm_req)² subject to (39)-(42); with the default
 bound μ ≤ 1 it therefore returns the largest phase margin that the other specs allow and reports
@@ -89,8 +92,24 @@ def loop_response(gains: Gains, omega_rad_s: np.ndarray) -> np.ndarray:
 
 
 def _phase_deg(gains: Gains, omega: np.ndarray) -> np.ndarray:
-    # ∠C lies in (-90λ, 90μ) ⊂ (-180, 180), so np.angle needs no unwrapping; ∠P = -180°.
+    """∠L in degrees (principal ∠C - 180°).
+
+    For λ + μ ≤ 2 the principal value is the continuous phase (∠C ∈ (-90λ, 90μ)); otherwise
+    :func:`_continuous_phase_deg` resolves the branch.
+    """
     return np.degrees(np.angle(controller_response(gains, omega))) - 180.0
+
+
+def _continuous_phase_deg(gains: Gains, omega: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """∠L at ``omega`` on the branch continuous in ω and equal to 90μ - 180° as ω → ∞."""
+    lam, mu = _orders(gains)
+    principal = _phase_deg(gains, omega)
+    if lam + mu <= 2.0:
+        return principal
+    dense = np.degrees(np.unwrap(np.angle(controller_response(gains, grid[::-1]))))[::-1]
+    dense += 90.0 * mu - dense[-1] - 180.0
+    nearest = np.interp(np.log(omega), np.log(grid), dense)
+    return principal + 360.0 * np.round((nearest - principal) / 360.0)
 
 
 def _phase_slope_deg_per_rad_s(gains: Gains, omega: np.ndarray) -> np.ndarray:
@@ -223,7 +242,7 @@ def evaluate_gains(
         raise TuningError(
             f"loop gain of {gains} never crosses 0 dB in [{omega_lo_rad_s:g}, {omega_hi_rad_s:g}] rad/s"
         )
-    margins = [180.0 + float(_phase_deg(gains, np.array([w]))[0]) for w in crossings]
+    margins = [180.0 + float(_continuous_phase_deg(gains, np.array([w]), grid)[0]) for w in crossings]
     k = int(np.argmin(margins))
     w_gc = crossings[k]
     phase_crossings = _roots_on_grid(
@@ -250,11 +269,42 @@ def evaluate_gains(
         peak_complementary_db=float(t_db.max()),
         complementary_above_db=float(t_db[grid >= w_t].max()),
         sensitivity_below_db=float(s_db[grid <= w_s].max()),
-        phase_at_spec_crossover_deg=180.0 + float(_phase_deg(gains, np.array([specs.crossover_rad_s]))[0]),
+        phase_at_spec_crossover_deg=180.0
+        + float(_continuous_phase_deg(gains, np.array([specs.crossover_rad_s]), grid)[0]),
         omega_t_rad_s=float(w_t),
         omega_s_rad_s=float(w_s),
         spec_crossover_rad_s=float(specs.crossover_rad_s),
     )
+
+
+def sampled_loop_decay(gains: Gains, dt_s: float = 0.001, duration_s: float = 5.0, error0_rad: float = 1e-3) -> float:
+    """max |q̃| over the last second / q̃(0) for the discrete controller on the sampled q̈ = a.
+
+    A time-domain check of closed-loop stability that the frequency-domain margins cannot
+    give when the phase of C winds (λ + μ > 2): < 1 means the error decays, > 1 that it does
+    not. Uses the controller exactly as the simulation runs it (default options).
+    """
+    from deltasim.control.gains import make_controller
+
+    name = "fopid" if isinstance(gains, FOPIDGains) else "iopid"
+    ctl = make_controller(name, gains, dt_s=dt_s)
+    q = np.full(1, error0_rad)
+    v = np.zeros(1)
+    zero = np.zeros(1)
+    ctl_bank = ctl._bank.__class__(ctl.system, 1)
+    n = int(round(duration_s / dt_s))
+    tail = int(round(1.0 / dt_s))
+    worst = 0.0
+    with np.errstate(all="ignore"):
+        for k in range(n):
+            a = -ctl_bank.step(q, v)[0]
+            v = v + a * dt_s
+            q = q + v * dt_s
+            if not np.isfinite(q[0]) or abs(q[0]) > 1e3 * error0_rad:
+                return math.inf
+            if k >= n - tail:
+                worst = max(worst, abs(q[0]))
+    return worst / error0_rad
 
 
 @dataclass(frozen=True)
@@ -359,7 +409,7 @@ def tune_fopid(
     """FOPID gains for C(s)/s² by constrained optimisation of eq. (38)-(42) (the paper's Fig. 8).
 
     The constraints are |L(jω_c)| = 1 (39), d∠L/dω(ω_c) = 0 (40), |T| ≤ M_t on a grid over
-    [ω_t, 1000 ω_t] (41), |S| ≤ M_s on a grid over [ω_s/1000, ω_s] (42), and a single gain
+    [ω_t, 1000 ω_t] (41), |S| ≤ M_s on a grid over [ω_s/1000, ω_s] (42), a single gain
     crossover (|L| > 1 on [ω_s, ω_c) and < 1 on (ω_c, ω_t]). SLSQP (in place of Matlab's
     fmincon) works on (log10 k_p, log10 k_i, log10 k_d, λ, μ) from Table 4's gains and
     ``n_starts - 1`` seeded random starts, in two stages:
@@ -479,7 +529,8 @@ def tune_fopid(
             if not np.all(np.isfinite(res.x)):
                 continue
             v = violation(res.x, extra_equality)
-            key = (v > feasibility_tol, v if v > feasibility_tol else 0.0, float(objective(res.x)))
+            decays = extra_equality is None or sampled_loop_decay(_unpack(res.x)) < 0.05
+            key = (not decays, v > feasibility_tol, v if v > feasibility_tol else 0.0, float(objective(res.x)))
             if best is None or key < best[0]:
                 best = (key, res)
         return None if best is None else best[1]
@@ -501,8 +552,11 @@ def tune_fopid(
     res = stage2 if stage2 is not None else stage1
     gains = _unpack(res.x)
     evaluation = evaluate_gains(gains, specs)
-    checks = check_specs(evaluation, specs)
-    reasons = list(_reasons(checks, specs, gains, mu_max))
+    decay = sampled_loop_decay(gains)
+    checks = check_specs(evaluation, specs) + (
+        SpecCheck("sampled closed loop: max|e| in 4-5 s / e(0)", "(27)", "< 0.05", decay, "-", decay < 0.05),
+    )
+    reasons = list(_reasons(checks, specs, pm_max, mu_max))
     if not reached:
         reasons.append(
             f"largest phase margin compatible with (39)-(42) is {pm_max:.1f} deg, reached only by a "
@@ -525,7 +579,9 @@ def tune_fopid(
     )
 
 
-def _reasons(checks: Sequence[SpecCheck], specs: FOPIDSpecs, gains: FOPIDGains, mu_max: float) -> tuple[str, ...]:
+def _reasons(
+    checks: Sequence[SpecCheck], specs: FOPIDSpecs, gains_pm_max: float, mu_max: float
+) -> tuple[str, ...]:
     reasons = []
     for c in checks:
         if c.met:
@@ -533,13 +589,19 @@ def _reasons(checks: Sequence[SpecCheck], specs: FOPIDSpecs, gains: FOPIDGains, 
         if c.equation == "(38)" and specs.phase_margin_deg >= 90.0 * mu_max:
             reasons.append(
                 f"phase margin {specs.phase_margin_deg:g} deg cannot be met with mu <= {mu_max:g}: "
-                f"angle C(jw) < 90*mu deg for every w, so pm < {90.0 * mu_max:g} deg "
-                f"(needs mu > {specs.phase_margin_deg / 90.0:.3f})"
+                f"angle C(jw) < 90*mu deg for every w when lam + mu <= 2, so pm < {90.0 * mu_max:g} deg "
+                f"(needs mu > {specs.phase_margin_deg / 90.0:.3f}); the optimiser found at most "
+                f"{gains_pm_max:.1f} deg"
             )
         elif c.equation == "(38)":
             reasons.append(
                 f"phase margin {specs.phase_margin_deg:g} deg not reached together with (39)-(42): "
                 f"best compromise {c.achieved:.1f} deg"
+            )
+        elif c.equation == "(27)":
+            reasons.append(
+                f"the returned gains do not regulate the sampled double integrator (error ratio "
+                f"{c.achieved:.3g} after 5 s): do not use them"
             )
         else:
             reasons.append(

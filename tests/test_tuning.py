@@ -1,0 +1,154 @@
+"""Loop evaluation and FOPID tuning (eq. 38-42) against the reference figures and python-control."""
+
+import argparse
+import math
+
+import control
+import numpy as np
+import pytest
+
+from deltasim.control import FOPIDGains, IOPIDGains, load_gains
+from deltasim.control.fractional import OustaloupSpec, oustaloup_zpk
+from deltasim.control.gains import load_gains_file
+from deltasim.control.tuning import (
+    FOPIDSpecs,
+    add_tune_arguments,
+    controller_response,
+    evaluate_gains,
+    run_tune,
+    tune_fopid,
+)
+from deltasim.errors import ConfigError
+
+
+@pytest.fixture(scope="module")
+def paper_result():
+    return tune_fopid()
+
+
+# Reference README: Table 4's FOPID crosses at about 190 rad/s with about 75 deg, and has about
+# 62 deg at 38.86 rad/s; the IOPID crosses at about 165 rad/s with about 76 deg.
+@pytest.mark.parametrize(
+    "controller, crossover, margin, margin_at_spec",
+    [("fopid", 190.0, 75.0, 62.0), ("iopid", 165.0, 76.0, None)],
+)
+def test_table_4_against_reference_figures(controller, crossover, margin, margin_at_spec):
+    # Tolerances: 2 % on the crossover, 1 deg on the margins (the README rounds).
+    e = evaluate_gains(load_gains(controller, "paper"))
+    assert e.crossover_rad_s == pytest.approx(crossover, rel=0.02)
+    assert e.phase_margin_deg == pytest.approx(margin, abs=1.0)
+    if margin_at_spec is not None:
+        assert e.phase_at_spec_crossover_deg == pytest.approx(margin_at_spec, abs=1.0)
+
+
+def test_iopid_margins_match_python_control():
+    # Exact rational loop (kd s² + kp s + ki)/s³: crossover within 1e-6 relative, phase
+    # margin within 1e-4 deg, gain margin within 1e-3 dB of control.stability_margins.
+    g = load_gains("iopid", "paper")
+    loop = control.tf([g.kd, g.kp, g.ki], [1.0, 0.0, 0.0, 0.0])
+    gm, pm, _, wpc, wgc, _ = control.stability_margins(loop)
+    e = evaluate_gains(g)
+    assert e.crossover_rad_s == pytest.approx(wgc, rel=1e-6)
+    assert e.phase_margin_deg == pytest.approx(pm, abs=1e-4)
+    assert e.phase_crossover_rad_s == pytest.approx(wpc, rel=1e-6)
+    assert e.gain_margin_db == pytest.approx(20 * math.log10(gm), abs=1e-3)
+
+
+@pytest.mark.parametrize("source", ["paper"])
+def test_fopid_margins_match_python_control_on_oustaloup_loop(source):
+    # High-order rational approximation (Oustaloup, 19 pairs per operator over [1e-4, 1e5]
+    # rad/s) of C(s)/s², margins by python-control: crossover within 0.5 %, phase margin within
+    # 0.5 deg of the exact fractional evaluation.
+    g = load_gains("fopid", source)
+    spec = OustaloupSpec()
+
+    def frac(alpha):
+        n = int(round(-alpha)) if alpha < 0 else 0
+        z, p, k = oustaloup_zpk(alpha + n, spec)
+        sys = control.ss(control.zpk(z, p, k))
+        for _ in range(n):
+            sys = sys * control.ss(control.tf([1.0], [1.0, 0.0]))
+        return sys
+
+    c = control.ss([], [], [], [[g.kp]]) + g.ki * frac(-g.lam) + g.kd * frac(g.mu)
+    omega = np.logspace(-1, 4, 2000)
+    mag, phase, _ = control.frequency_response(c * control.tf([1.0], [1.0, 0.0, 0.0]), omega)
+    frd = control.frd(mag * np.exp(1j * phase), omega)
+    _, pm, _, _, wgc, _ = control.stability_margins(frd)
+    e = evaluate_gains(g)
+    assert e.crossover_rad_s == pytest.approx(wgc, rel=5e-3)
+    assert e.phase_margin_deg == pytest.approx(pm, abs=0.5)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_controller_phase_is_bounded_by_90_mu(seed):
+    # The feasibility argument: ∠C(jω) < 90 μ deg for any positive gains with λ + μ ≤ 2
+    # (checked on 2000 frequencies for 50 random gain sets per seed, no tolerance).
+    rng = np.random.default_rng(seed)
+    omega = np.logspace(-3, 5, 2000)
+    for _ in range(50):
+        lam = rng.uniform(0.1, 1.9)
+        g = FOPIDGains(*(10 ** rng.uniform(-1, 5, size=3)), lam, rng.uniform(0.05, 2.0 - lam))
+        assert np.degrees(np.angle(controller_response(g, omega))).max() < 90.0 * g.mu
+
+
+def test_paper_specs_are_reported_infeasible(paper_result):
+    r = paper_result
+    assert not r.feasible
+    by_eq = {c.equation: c for c in r.checks}
+    assert not by_eq["(38)"].met
+    assert all(by_eq[eq].met for eq in ("(39)", "(40)", "(41)", "(42)"))
+    assert any("mu > 1.111" in reason for reason in r.reasons)
+    # Largest reachable margin is the 90 mu_max = 90 deg bound (within 0.5 deg).
+    assert r.max_phase_margin_deg == pytest.approx(90.0, abs=0.5)
+    assert r.max_phase_margin_deg < 90.0 + 1e-6
+    # Crossover at 38.86 rad/s within 0.1 %.
+    assert r.evaluation.crossover_rad_s == pytest.approx(38.86, rel=1e-3)
+    # The sampled closed-loop check is reported as a row of its own.
+    assert any(c.equation == "(27)" for c in r.checks)
+
+
+def test_committed_tuned_gains_are_the_tuner_output(paper_result):
+    # data/gains/tuned.json was written by `deltasim tune --write`: same gains to 1e-6 relative.
+    tuned = load_gains("fopid", "tuned")
+    for name in ("kp", "ki", "kd", "lam", "mu"):
+        assert getattr(tuned, name) == pytest.approx(getattr(paper_result.gains, name), rel=1e-6)
+    assert load_gains("iopid", "tuned") == IOPIDGains.from_pole_placement(1.0, 80.0, 0.5)
+
+
+def test_table_4_mu_caps_the_phase_margin():
+    # With mu <= 0.88 (Table 4's), no gains reach more than 79.2 deg.
+    r = tune_fopid(mu_max=0.88, n_starts=6)
+    assert r.max_phase_margin_deg < 79.2
+    assert not r.feasible
+
+
+@pytest.mark.xfail(strict=True, reason="known limitation: the frequency specs (38)-(42) leave k_p free and "
+                   "SLSQP drives it to its lower bound, so the sampled loop does not regulate (docs/control.md)")
+def test_feasible_specs_are_met():
+    # A reachable request (60 deg at 38.86 rad/s) is met within the specs' tolerances.
+    r = tune_fopid(FOPIDSpecs(phase_margin_deg=60.0), n_starts=6)
+    assert r.feasible, r.reasons
+    assert r.evaluation.phase_margin_deg == pytest.approx(60.0, abs=1.0)
+
+
+def _args(*argv):
+    parser = argparse.ArgumentParser()
+    add_tune_arguments(parser)
+    return parser.parse_args(list(argv))
+
+
+def test_cli_evaluate_prints_table(capsys):
+    assert run_tune(_args("--evaluate", "paper")) == 0
+    out = capsys.readouterr().out
+    assert "phase margin" in out and "met?" in out and "FOPID kp=2861" in out and "IOPID kp=6480" in out
+
+
+def test_cli_write_and_bad_source(tmp_path, capsys):
+    path = tmp_path / "g.json"
+    assert run_tune(_args("--phase-margin-deg", "60", "--starts", "4", "--write", str(path))) == 0
+    assert set(load_gains_file(path)) == {"fopid", "iopid"}
+    with pytest.raises(ConfigError, match="paper, tuned"):
+        run_tune(_args("--evaluate", str(tmp_path / "missing.json")))
+    with pytest.raises(ConfigError, match="omega_s < omega_c < omega_t"):
+        run_tune(_args("--omega-t-rad-s", "10"))
