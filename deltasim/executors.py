@@ -1,0 +1,118 @@
+"""Where the batch's independent jobs run: the `Executor` interface and its local engines.
+
+The batch (`deltasim.batch`) and the report's figure phase only ever call
+``executor.map_unordered(fn, jobs)``. Anything that satisfies the `Executor` protocol can run
+them, so a distributed engine (a Ray / Dask / cluster-queue client) plugs in by implementing
+that one method; nothing in the scenarios, the closed loop or the batch changes.
+
+The contract an engine must keep:
+
+- `fn` is a module-level function (picklable by reference) and every job and every result is a
+  plain picklable value (frozen dataclasses of numbers, strings and paths). Workers share
+  nothing with the caller except the file system: a job writes its files under paths it
+  carries, and returns a small summary.
+- ``map_unordered`` yields one result per job, in completion order (the caller sorts; it never
+  relies on order). It yields each result as soon as it exists, so progress can be shown.
+- `fn` reports expected failures in its result (the batch's `RunOutcome.status`); an
+  exception escaping `fn` is a bug or an infrastructure failure. The local engines re-raise
+  it from ``map_unordered`` *after* yielding every other result; a distributed engine should
+  do the same rather than drop the remaining jobs.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import multiprocessing
+import os
+from typing import Callable, Iterable, Iterator, Protocol, TypeVar, runtime_checkable
+
+from deltasim.errors import ConfigError
+
+J = TypeVar("J")
+R = TypeVar("R")
+
+__all__ = ["Executor", "SerialExecutor", "ProcessExecutor", "make_executor", "default_jobs"]
+
+
+@runtime_checkable
+class Executor(Protocol):
+    """Runs independent jobs; the only interface the batch depends on."""
+
+    def map_unordered(self, fn: Callable[[J], R], jobs: Iterable[J]) -> Iterator[R]:
+        """Yield ``fn(job)`` for every job, in completion order."""
+        ...
+
+
+class SerialExecutor:
+    """Runs every job in the calling process, one after the other (``--jobs 1``; debugging, tests)."""
+
+    workers = 1
+
+    def map_unordered(self, fn: Callable[[J], R], jobs: Iterable[J]) -> Iterator[R]:
+        errors: list[BaseException] = []
+        for job in jobs:
+            try:
+                result = fn(job)
+            except Exception as exc:  # keep going; re-raised below, after the others
+                errors.append(exc)
+                continue
+            yield result
+        if errors:
+            raise errors[0]
+
+
+class ProcessExecutor:
+    """A local pool of worker processes (`concurrent.futures.ProcessPoolExecutor`).
+
+    Parameters
+    ----------
+    workers
+        Number of worker processes (>= 1).
+    start_method
+        multiprocessing start method; ``"spawn"`` by default, so a worker never inherits the
+        parent's MuJoCo, matplotlib or thread state (costs ~1 s of import per worker, once).
+    """
+
+    def __init__(self, workers: int, start_method: str = "spawn"):
+        if int(workers) < 1:
+            raise ConfigError(f"number of worker processes must be >= 1, got {workers!r}")
+        self.workers = int(workers)
+        self.start_method = start_method
+
+    def map_unordered(self, fn: Callable[[J], R], jobs: Iterable[J]) -> Iterator[R]:
+        jobs = list(jobs)
+        if not jobs:
+            return
+        context = multiprocessing.get_context(self.start_method)
+        errors: list[BaseException] = []
+        with concurrent.futures.ProcessPoolExecutor(max_workers=min(self.workers, len(jobs)), mp_context=context) as pool:
+            futures = [pool.submit(fn, job) for job in jobs]
+            try:
+                for future in concurrent.futures.as_completed(futures):
+                    exc = future.exception()
+                    if exc is not None:
+                        errors.append(exc)
+                        continue
+                    yield future.result()
+            except BaseException:
+                for future in futures:
+                    future.cancel()
+                raise
+        if errors:
+            raise errors[0]
+
+
+def default_jobs() -> int:
+    """Worker processes by default: the CPUs this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def make_executor(jobs: int | None) -> Executor:
+    """`SerialExecutor` for one job, else a `ProcessExecutor` with `jobs` workers (None: all CPUs)."""
+    jobs = default_jobs() if jobs is None else int(jobs)
+    if jobs < 1:
+        raise ConfigError(f"--jobs must be >= 1, got {jobs}")
+    return SerialExecutor() if jobs == 1 else ProcessExecutor(jobs)
