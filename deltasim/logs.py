@@ -417,7 +417,6 @@ class RunLogWriter:
         if not self._checked:
             self._check_step_shapes(locals())
         t = int(time_s * _NS_PER_S + 0.5)
-        seq = self._step
         dumps = orjson.dumps
         try:
             # Fast path for numpy arrays: tolist() then orjson's list encoder is about twice
@@ -450,8 +449,53 @@ class RunLogWriter:
                           default=_json_default, option=_JSON_OPTIONS)
             control = dumps({"torque_nm": torque_nm, "disturbance_nm": disturbance_nm},
                             default=_json_default, option=_JSON_OPTIONS)
+        self._append_step(t, time_s, ref, state, control)
+
+    def write_steps(
+        self,
+        time_s: np.ndarray,
+        position_ref_mm: np.ndarray,
+        alpha_ref_rad: np.ndarray,
+        alpha_dot_ref_rad_s: np.ndarray,
+        alpha_ddot_ref_rad_s2: np.ndarray,
+        alpha_rad: np.ndarray,
+        alpha_dot_rad_s: np.ndarray,
+        alpha_measured_rad: np.ndarray,
+        alpha_dot_measured_rad_s: np.ndarray,
+        platform_position_mm: np.ndarray,
+        loop_closure_error_mm: np.ndarray,
+        platform_tilt_deg: np.ndarray,
+        torque_nm: np.ndarray,
+        disturbance_nm: np.ndarray,
+    ) -> None:
+        """Log a block of control steps at once: the arguments of `write_step` stacked as (m,) and
+        (m, 3) arrays. Same messages as m calls of `write_step`, at a fraction of the cost (the
+        numpy → Python conversion happens once per block)."""
+        if self._closed:
+            raise LogError(f"{self.path}: write_steps after close")
+        columns = [np.asarray(a, dtype=float).tolist() for a in (
+            time_s, position_ref_mm, alpha_ref_rad, alpha_dot_ref_rad_s, alpha_ddot_ref_rad_s2, alpha_rad,
+            alpha_dot_rad_s, alpha_measured_rad, alpha_dot_measured_rad_s, platform_position_mm,
+            loop_closure_error_mm, platform_tilt_deg, torque_nm, disturbance_nm)]
+        if not columns[0]:
+            return
+        if not self._checked:
+            self._check_step_shapes({"position_ref_mm": columns[1][0], "alpha_rad": columns[5][0], "torque_nm": columns[12][0]})
+        if not columns[0][0] >= 0.0:
+            raise LogError(f"time_s must be a non-negative number, got {columns[0][0]}")
+        dumps = orjson.dumps
+        for (ts, pr, ar, adr, addr, a, ad, am, adm, pp, lc, tilt, tq, dist) in zip(*columns):
+            ref = dumps({"position_mm": pr, "alpha_rad": ar, "alpha_dot_rad_s": adr, "alpha_ddot_rad_s2": addr})
+            state = dumps({"alpha_rad": a, "alpha_dot_rad_s": ad, "alpha_measured_rad": am,
+                           "alpha_dot_measured_rad_s": adm, "platform_position_mm": pp,
+                           "loop_closure_error_mm": lc, "platform_tilt_deg": tilt})
+            control = dumps({"torque_nm": tq, "disturbance_nm": dist})
+            self._append_step(int(ts * _NS_PER_S + 0.5), ts, ref, state, control)
+
+    def _append_step(self, t: int, time_s: float, ref: bytes, state: bytes, control: bytes) -> None:
         chunk = self._chunk
         pack = _MESSAGE_HEADER.pack
+        seq = self._step
         # Unrolled: one MCAP Message record per channel, indexed by (log_time, chunk offset).
         index = self._reference_index
         index.append(t)

@@ -172,7 +172,7 @@ class DeltaPlant:
         self.alpha_view = _strided_view(d.qpos, self._shoulder_qpos)
         self.alpha_dot_view = _strided_view(d.qvel, self._shoulder_dof)
         self.platform_pose_view = d.qpos[self._platform_qpos : self._platform_qpos + 7]
-        self._ctrl_view = _strided_view(d.ctrl, self._actuators)
+        self.ctrl_view = _strided_view(d.ctrl, self._actuators)
 
     def applied_torque_nm(self) -> np.ndarray:
         """Torque each motor applies (N·m, positive lifting), as MuJoCo's actuator force sensor reads it."""
@@ -181,7 +181,7 @@ class DeltaPlant:
     # -- actuation -------------------------------------------------------------------------------
     def step(self, torque_nm: np.ndarray) -> None:
         """Apply motor torques (N·m, positive lifts the arm) for one control period."""
-        self._ctrl_view[:] = torque_nm
+        self.ctrl_view[:] = torque_nm
         for _ in range(self.substeps):
             mujoco.mj_step(self.model, self.data)
 

@@ -195,7 +195,17 @@ def simulate(
     writer = RunLogWriter(log_path, run_metadata(config, gains, parameters)) if log_path is not None else None
     ref_alpha, ref_alpha_dot, ref_alpha_ddot = reference.alpha_rad, reference.alpha_dot_rad_s, reference.alpha_ddot_rad_s2
     ref_position_mm = reference.position_m * 1e3
-    inertia, sin_coef, cos_coef, offset = terms.inertia, terms.sin_coef, terms.cos_coef, terms.offset
+    # A sin α + B cos α = R sin(α + φ): one ufunc call per step instead of four.
+    inertia, offset = terms.inertia, terms.offset
+    amplitude, phase = np.hypot(terms.sin_coef, terms.cos_coef), np.arctan2(terms.cos_coef, terms.sin_coef)
+    has_offset = bool(np.any(offset))
+    acceleration, sin = controller.acceleration, np.sin
+    # The plant's step, inlined: writing the motor torques and stepping MuJoCo is half of the
+    # per-step cost that is not physics.
+    model, data, mj_step = plant.model, plant.data, mujoco.mj_step
+    ctrl_v, substeps = plant.ctrl_view, range(plant.substeps)
+    disturbed = bool(np.any(disturbance))
+    corrupted_sensors = bool(np.any(noise)) or use_difference
     inv_dt = 1.0 / config.dt_s
     t_s = reference.t_s
     plant.reset(reference.position_m[0])
@@ -213,18 +223,21 @@ def simulate(
         """Convert, check and log steps [block_start, stop); raise DivergenceError at the first bad one."""
         nonlocal block_start
         sl = slice(block_start, stop)
+        if not corrupted_sensors:  # the controller saw the true state
+            s_meas[sl] = s_alpha[sl]
+            s_meas_dot[sl] = s_alpha_dot[sl]
         s_platform[sl] = platform_position_from_pose(geometry, s_pose[sl]) * 1e3
         s_tilt[sl] = np.degrees(platform_tilt_from_pose(s_pose[sl]))
         s_closure[sl] = loop_closure_from_violation(s_violation[sl]) * 1e3
         failure = _first_failure(t_s[sl], s_alpha[sl], s_torque[sl], s_closure[sl], plant.data.warning[bad_qacc].number > 0)
         last = stop if failure is None else block_start + failure[0]
-        if writer is not None:
-            for i in range(block_start, last):
-                writer.write_step(
-                    t_s[i], ref_position_mm[i], ref_alpha[i], ref_alpha_dot[i], ref_alpha_ddot[i],
-                    s_alpha[i], s_alpha_dot[i], s_meas[i], s_meas_dot[i], s_platform[i],
-                    s_closure[i], s_tilt[i], s_torque[i], disturbance[i],
-                )
+        if writer is not None and last > block_start:
+            lg = slice(block_start, last)
+            writer.write_steps(
+                t_s[lg], ref_position_mm[lg], ref_alpha[lg], ref_alpha_dot[lg], ref_alpha_ddot[lg],
+                s_alpha[lg], s_alpha_dot[lg], s_meas[lg], s_meas_dot[lg], s_platform[lg],
+                s_closure[lg], s_tilt[lg], s_torque[lg], disturbance[lg],
+            )
         block_start = stop
         if failure is not None:
             raise DivergenceError(failure[1], float(t_s[last]))
@@ -239,15 +252,23 @@ def simulate(
                 previous_measured = measured
             else:
                 measured_dot = alpha_dot_v
-            accel = controller.acceleration(measured - ref_alpha[k], measured_dot - ref_alpha_dot[k], ref_alpha_ddot[k])
-            torque = inertia * accel + sin_coef[k] * np.sin(measured) + cos_coef[k] * np.cos(measured) + offset[k]
+            accel = acceleration(measured - ref_alpha[k], measured_dot - ref_alpha_dot[k], ref_alpha_ddot[k])
+            torque = inertia * accel + amplitude[k] * sin(measured + phase[k])
+            if has_offset:
+                torque += offset[k]
             s_alpha[k] = alpha_v
             s_alpha_dot[k] = alpha_dot_v
-            s_meas[k] = measured
-            s_meas_dot[k] = measured_dot
+            if corrupted_sensors:
+                s_meas[k] = measured
+                s_meas_dot[k] = measured_dot
             s_torque[k] = torque
             s_pose[k] = pose_v
-            plant.step(torque + disturbance[k])
+            if disturbed:
+                ctrl_v[:] = torque + disturbance[k]
+            else:
+                ctrl_v[:] = torque
+            for _ in substeps:
+                mj_step(model, data)
             s_violation[k] = violation_v
             s_body_xpos[k] = body_xpos_v
             s_body_xquat[k] = body_xquat_v

@@ -1,0 +1,142 @@
+"""Speed and memory of deltasim, as ratios against raw MuJoCo stepping of the same model.
+
+Prints:
+1. raw physics: mj_step of the delta model (steps/s, simulated s per wall s), with and without
+   the 10 kg payload;
+2. one closed-loop run (default T1, FOPID) with and without MCAP logging: real-time factor and
+   the cost per control step of everything that is not physics, as a multiple of the physics;
+3. the parts: controller (outer loop) alone, log writing alone, per step;
+4. peak resident memory;
+5. with --batch: the wall time of the full default robustness batch (24 runs).
+
+Usage: python scripts/bench.py [--traj T1] [--ctrl fopid] [--repeat 3] [--batch] [--jobs 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import tempfile
+import time
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+
+def raw_physics(payload_kg: float, steps: int) -> float:
+    """Seconds per mj_step of the model held at home by its static torque."""
+    from deltasim.plant import DeltaPlant
+
+    plant = DeltaPlant(payload_kg=payload_kg)
+    hold = plant.holding_torque_nm(np.array([0.0, 0.0, 0.36]))
+    plant.reset()
+    m, d = plant.model, plant.data
+    d.ctrl[:] = hold
+    for _ in range(200):  # warm-up
+        mujoco.mj_step(m, d)
+    start = time.perf_counter()
+    for _ in range(steps):
+        mujoco.mj_step(m, d)
+    return (time.perf_counter() - start) / steps
+
+
+def closed_loop(traj: str, ctrl: str, log: bool, repeat: int) -> tuple[float, int, float]:
+    """(best wall seconds, steps, simulated seconds) of one run."""
+    from deltasim.simulate import RunConfig, simulate
+    from deltasim.trajectory import named_trajectory
+
+    config = RunConfig(trajectory=named_trajectory(traj), controller=ctrl)
+    best = np.inf
+    with tempfile.TemporaryDirectory() as tmp:
+        for _ in range(repeat):
+            start = time.perf_counter()
+            result = simulate(config, log_path=Path(tmp) / "bench.mcap" if log else None)
+            best = min(best, time.perf_counter() - start)
+    return best, result.steps, float(result.series["t_s"][-1])
+
+
+def controller_cost(ctrl: str, steps: int) -> float:
+    """Seconds per call of the outer-loop controller (FOPID/IOPID) with the paper's gains."""
+    from deltasim.control.gains import load_gains, make_controller
+
+    c = make_controller(ctrl, load_gains(ctrl, "paper"), dt_s=0.001, **({"derivative_input": "rate"} if ctrl == "fopid" else {}))
+    rng = np.random.default_rng(0)
+    e = rng.normal(0, 1e-4, (steps, 3))
+    start = time.perf_counter()
+    zero = np.zeros(3)
+    for k in range(steps):
+        c.acceleration(e[k], e[k], zero)
+    return (time.perf_counter() - start) / steps
+
+
+def logging_cost(steps: int) -> float:
+    """Seconds per `RunLogWriter.write_step` (three messages), zstd chunks."""
+    from deltasim.logs import RunLogWriter
+
+    rng = np.random.default_rng(0)
+    rows = rng.normal(size=(steps, 3))
+    with tempfile.TemporaryDirectory() as tmp:
+        writer = RunLogWriter(Path(tmp) / "bench.mcap", {"bench": True})
+        start = time.perf_counter()
+        for k in range(steps):
+            r = rows[k]
+            writer.write_step(k * 1e-3, r, r, r, r, r, r, r, r, r, 1e-4, 1e-3, r, r)
+        writer.close()
+        return (time.perf_counter() - start) / steps
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--traj", default="T1")
+    parser.add_argument("--ctrl", default="fopid")
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--batch", action="store_true", help="also time the full default batch")
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    args = parser.parse_args()
+
+    from deltasim.modelgen import TIMESTEP_S
+
+    print(f"deltasim benchmark: mujoco {mujoco.__version__}, numpy {np.__version__}, {os.cpu_count()} cores, timestep {TIMESTEP_S * 1e3:g} ms")
+    physics = raw_physics(0.0, 20000)
+    physics_payload = raw_physics(10.0, 20000)
+    print("\n1. raw MuJoCo stepping (27 dof, 6 connect constraints, Newton)")
+    for label, cost in (("no payload", physics), ("10 kg payload", physics_payload)):
+        print(f"   {label:14s} {cost * 1e6:6.1f} us/step  {1 / cost:8.0f} steps/s  {TIMESTEP_S / cost:6.1f}x real time")
+
+    print(f"\n2. closed loop, {args.traj} with {args.ctrl} (best of {args.repeat}; includes set-up: model load, reference, CTC terms)")
+    rows = {}
+    for log in (False, True):
+        wall, steps, sim_s = closed_loop(args.traj, args.ctrl, log, args.repeat)
+        per_step = wall / steps
+        rows[log] = per_step
+        label = "with MCAP log" if log else "no log"
+        print(f"   {label:14s} {wall:6.3f} s wall for {sim_s:.2f} s simulated = {sim_s / wall:5.1f}x real time; "
+              f"{per_step * 1e6:6.1f} us/step = {per_step / physics:4.2f}x physics; "
+              f"controller+logging+loop = {(per_step - physics) / physics:4.2f}x physics")
+
+    print("\n3. parts, per control step")
+    c = controller_cost(args.ctrl, 20000)
+    w = logging_cost(20000)
+    print(f"   physics (mj_step)        {physics * 1e6:6.1f} us  1.00x")
+    print(f"   controller ({args.ctrl})      {c * 1e6:6.1f} us  {c / physics:4.2f}x physics")
+    print(f"   log write (3 messages)   {w * 1e6:6.1f} us  {w / physics:4.2f}x physics")
+    print(f"   rest of the loop (CTC law, sensors, bookkeeping) {(rows[True] - physics - c - w) * 1e6:6.1f} us  {(rows[True] - physics - c - w) / physics:4.2f}x physics")
+
+    rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"\n4. peak resident memory of this process: {rss_mb:.0f} MB")
+
+    if args.batch:
+        import subprocess
+        import sys
+
+        with tempfile.TemporaryDirectory() as tmp:
+            start = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "deltasim.cli", "batch", "--jobs", str(args.jobs), "--out", tmp], check=True, stdout=subprocess.DEVNULL)
+            wall = time.perf_counter() - start
+        print(f"\n5. full default batch (3 trajectories x 2 controllers x 4 conditions = 24 runs, --jobs {args.jobs}): {wall:.1f} s wall")
+
+
+if __name__ == "__main__":
+    main()
