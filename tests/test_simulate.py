@@ -1,0 +1,103 @@
+"""The closed loop: determinism, computed-torque linearisation, divergence handling, logging."""
+
+import numpy as np
+import pytest
+
+from deltasim.dynamics import PHYSICAL_PARAMETER_NAMES, physical_parameters_of
+from deltasim.errors import DivergenceError
+from deltasim.geometry import PAPER_GEOMETRY
+from deltasim.logs import read_run
+from deltasim.scenarios import Scenario
+from deltasim.simulate import RunConfig, simulate, write_metrics
+from deltasim.trajectory import TrajectorySpec
+
+# 0.36 -> 0.42 m down, then 60 mm sideways: 1.5 s of motion, ~1.8 s with the holds
+SHORT = TrajectorySpec(name="short", waypoints_m=((0, 0, 0.36), (0, 0, 0.42), (0.06, 0, 0.42)))
+
+
+def test_same_seed_same_run_different_seed_different_noise():
+    # bit-for-bit: the loop has no hidden state and the noise generator is seeded
+    noisy = Scenario(condition="noise")
+    a = simulate(RunConfig(SHORT, "fopid", scenario=noisy, seed=7))
+    b = simulate(RunConfig(SHORT, "fopid", scenario=noisy, seed=7))
+    c = simulate(RunConfig(SHORT, "fopid", scenario=noisy, seed=8))
+    assert np.array_equal(a.series["torque_nm"], b.series["torque_nm"])
+    assert np.array_equal(a.series["alpha_measured_rad"], b.series["alpha_measured_rad"])
+    assert not np.array_equal(a.series["alpha_measured_rad"], c.series["alpha_measured_rad"])
+    noise = a.series["alpha_measured_rad"] - a.series["alpha_rad"]
+    assert np.max(np.abs(noise)) <= np.radians(0.5) + 1e-15  # uniform on ±0.5°
+
+
+@pytest.mark.parametrize("controller", ["fopid", "iopid"])
+def test_tracking_with_the_authors_model(controller):
+    # the paper's scale: joint RMSE well below the paper's 0.04-0.1°, torques 1.5-3 N m
+    r = simulate(RunConfig(SHORT, controller))
+    assert max(r.indexes["rmse_joint"].values()) < 0.1  # deg
+    assert all(1.0 < v < 3.5 for v in r.indexes["rms_torque"].values())  # N m
+    assert np.max(r.series["loop_closure_error_mm"]) < 0.05
+    assert np.max(r.series["platform_tilt_deg"]) < 0.05
+
+
+def test_exact_model_makes_ctc_track_better(tmp_path):
+    # computed torque with the plant's own (mesh) parameters: the residual error comes only from
+    # the rods' inertia and the platform's inertia left out of the point-mass model, so it must
+    # beat the authors' regression model on the same trajectory
+    truth = physical_parameters_of(PAPER_GEOMETRY)
+    path = tmp_path / "truth.json"
+    import json
+
+    path.write_text(json.dumps({"model": "physical", "parameters": dict(zip(PHYSICAL_PARAMETER_NAMES, truth.values.tolist()))}))
+    exact = simulate(RunConfig(SHORT, "iopid", parameters_source=str(path)))
+    authors = simulate(RunConfig(SHORT, "iopid"))
+    assert exact.indexes["global_tracking_norm"]["all"] < authors.indexes["global_tracking_norm"]["all"]
+    assert max(exact.indexes["rmse_joint"].values()) < 0.5 * max(authors.indexes["rmse_joint"].values())
+
+
+def test_log_holds_exactly_what_the_loop_computed(tmp_path):
+    path = tmp_path / "short.mcap"
+    r = simulate(RunConfig(SHORT, "fopid", scenario=Scenario(condition="noise")), log_path=path)
+    run = read_run(path)
+    assert run.complete and len(run) == r.steps
+    for name in ("torque_nm", "alpha_rad", "alpha_measured_rad", "platform_position_mm", "loop_closure_error_mm"):
+        assert np.array_equal(getattr(run, name), r.series[name]), name  # JSON floats round-trip exactly
+    assert run.metadata["controller"] == "fopid" and run.metadata["scenario"]["condition"] == "noise"
+    assert np.allclose(np.diff(run.time_s), 1e-3, atol=1e-12)
+
+
+def test_metrics_file_uses_the_paper_names(tmp_path):
+    r = simulate(RunConfig(SHORT, "iopid"))
+    import json
+
+    doc = json.loads(write_metrics(r, tmp_path / "m.json").read_text())
+    assert set(doc["indexes"]) == {"rmse_position", "rmse_joint", "rms_torque", "tracking_norm", "global_tracking_norm"}
+    assert set(doc["indexes"]["rmse_position"]) == {"x", "y", "z"}
+    assert set(doc["indexes"]["tracking_norm"]) == {"alpha1", "alpha2", "alpha3"}
+    assert set(doc["indexes"]["global_tracking_norm"]) == {"all"}
+
+
+def test_disturbance_enters_the_plant_at_the_right_time():
+    # eq. (47) with t absolute; a window placed inside the short run, amplitude scaled so the
+    # torque is 2 N m at onset: the joint error reacts only after the onset
+    start = 1.0
+    amplitude = 2.0 / np.exp(-2.0 * start)
+    r = simulate(RunConfig(SHORT, "iopid", scenario=Scenario(condition="disturbance", disturbance_start_s=start, disturbance_duration_s=0.3, disturbance_amplitude_nm=amplitude)))
+    quiet = simulate(RunConfig(SHORT, "iopid"))
+    t = r.series["t_s"]
+    before, after = t < start, (t >= start) & (t < start + 0.3)
+    assert np.array_equal(r.series["alpha_rad"][before], quiet.series["alpha_rad"][before])
+    assert np.max(np.abs(r.series["alpha_rad"][after] - quiet.series["alpha_rad"][after])) > 1e-5
+    assert r.series["disturbance_nm"][after][0, 0] == pytest.approx(amplitude * np.exp(-2 * t[after][0]) * np.sin(500 * t[after][0]), rel=1e-12)
+
+
+def test_divergence_stops_the_run_and_keeps_an_incomplete_log(tmp_path):
+    # a 1e12 N m disturbance at t = 0.5 s throws the robot apart
+    path = tmp_path / "boom.mcap"
+    scenario = Scenario(condition="disturbance", disturbance_start_s=0.5, disturbance_amplitude_nm=1e12)
+    with pytest.raises(DivergenceError, match=r"at t = 0\.5\d\d s") as info:
+        simulate(RunConfig(SHORT, "iopid", scenario=scenario), log_path=path)
+    assert 0.5 <= info.value.time_s < 0.7
+    run = read_run(path)
+    assert not run.complete
+    assert "t = 0.5" in run.reason
+    assert 400 <= len(run) <= 700  # every step up to the failure, none after it
+    assert np.all(np.isfinite(run.alpha_rad))
