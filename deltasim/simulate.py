@@ -37,6 +37,7 @@ from deltasim import __version__
 from deltasim.control.gains import load_gains, make_controller
 from deltasim.dynamics import PAPER_JOINT_COLUMNS, ParameterSet, PhysicalModel, load_parameters
 from deltasim.errors import ConfigError, DivergenceError
+from deltasim.foxglove import SceneLogger
 from deltasim.geometry import PAPER_GEOMETRY, DeltaGeometry
 from deltasim.logs import RunLogWriter
 from deltasim.metrics import performance_indexes
@@ -121,7 +122,10 @@ def ctc_terms(parameters: ParameterSet, reference: JointReference, geometry: Del
         return CTCTerms(float(theta[0]), sin_coef, cos_coef, np.zeros((n, 3)))
     model = PhysicalModel(geometry)
     load = model.platform_load_arm(reference.position_m, reference.alpha_rad, reference.acceleration_m_s2)
-    return CTCTerms(-float(theta[0]), np.zeros((n, 3)), np.full((n, 3), float(theta[1])), float(theta[2]) * load)
+    offset = float(theta[2]) * load
+    if len(theta) > 3:  # viscous joint friction (regressor column −α̇), fed forward on the planned α̇
+        offset = offset - float(theta[3]) * reference.alpha_dot_rad_s
+    return CTCTerms(-float(theta[0]), np.zeros((n, 3)), np.full((n, 3), float(theta[1])), offset)
 
 
 def run_metadata(config: RunConfig, gains, parameters: ParameterSet) -> dict:
@@ -195,6 +199,7 @@ def simulate(
     writer = RunLogWriter(log_path, run_metadata(config, gains, parameters)) if log_path is not None else None
     ref_alpha, ref_alpha_dot, ref_alpha_ddot = reference.alpha_rad, reference.alpha_dot_rad_s, reference.alpha_ddot_rad_s2
     ref_position_mm = reference.position_m * 1e3
+    scene = SceneLogger(writer, plant.model, config.geometry, ref_position_mm) if writer is not None else None
     # A sin α + B cos α = R sin(α + φ): one ufunc call per step instead of four.
     inertia, offset = terms.inertia, terms.offset
     amplitude, phase = np.hypot(terms.sin_coef, terms.cos_coef), np.arctan2(terms.cos_coef, terms.sin_coef)
@@ -238,6 +243,7 @@ def simulate(
                 s_alpha[lg], s_alpha_dot[lg], s_meas[lg], s_meas_dot[lg], s_platform[lg],
                 s_closure[lg], s_tilt[lg], s_torque[lg], disturbance[lg],
             )
+            scene.write_block(t_s[lg], s_body_xpos[lg], s_body_xquat[lg])
         block_start = stop
         if failure is not None:
             raise DivergenceError(failure[1], float(t_s[last]))
