@@ -160,11 +160,23 @@ def load_parameters(source: str | Path) -> ParameterSet:
         params = data["parameters"]
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise ConfigError(f"cannot read parameter file {path}: {exc}") from None
-    names = PAPER_PARAMETER_NAMES if model == "paper" else tuple(params)
+    if model not in ("paper", "physical") or not isinstance(params, dict):
+        raise ConfigError(f"parameter file {path}: 'model' must be paper or physical and 'parameters' an object, got model {model!r}")
+    if model == "paper":
+        names = PAPER_PARAMETER_NAMES
+    else:  # canonical order (the CTC law and the regressor index by position), friction optional
+        names = PHYSICAL_PARAMETER_NAMES + ((FRICTION_PARAMETER_NAME,) if FRICTION_PARAMETER_NAME in params else ())
     missing = [n for n in names if n not in params]
-    if model not in ("paper", "physical") or missing or (model == "physical" and not set(PHYSICAL_PARAMETER_NAMES) <= set(params)):
-        raise ConfigError(f"parameter file {path}: model must be paper|physical with all its parameters (missing {missing})")
-    return ParameterSet(model, tuple(names), np.array([float(params[n]) for n in names]), str(path))
+    unknown = sorted(set(params) - set(names))
+    if missing or unknown:
+        raise ConfigError(f"parameter file {path}: {model} model needs {', '.join(names)} (missing {missing}, unknown {unknown})")
+    try:
+        values = np.array([float(params[n]) for n in names])
+    except (TypeError, ValueError):
+        raise ConfigError(f"parameter file {path}: every parameter must be a number") from None
+    if not np.all(np.isfinite(values)):
+        raise ConfigError(f"parameter file {path}: non-finite parameter value in {dict(zip(names, values.tolist()))}")
+    return ParameterSet(model, tuple(names), values, str(path))
 
 
 def physical_parameters_of(geometry: DeltaGeometry) -> ParameterSet:
