@@ -1,0 +1,458 @@
+"""The batch report: Tables 5-8 beside the paper's, FOPID/IOPID ratios, the verdicts, Figs. 10-16.
+
+`write_report(out_dir)` reads what `deltasim.batch` left in a folder (``results.csv``,
+``batch.json`` and the runs' MCAP logs) and writes ``report.md`` and ``figures/*.png``. It needs
+nothing from the batch process itself, so a report can be regenerated from a folder at any time.
+
+Layout (the paper's): per condition, one table with rows index × signal and, for T1, T2, T3,
+the columns FOPID ours | paper, IOPID ours | paper; then a table of the FOPID/IOPID ratio here
+and in the paper. Per condition four figures, each with one panel column per trajectory
+overlaying FOPID and IOPID as the paper does: 3D tracking (Figs. 10, 14, 15, 16), spatial error
+(Fig. 11), joint error (Fig. 12) and joint torque (Fig. 13); the paper shows the last three only
+for the nominal test, we draw them for all four.
+
+"FOPID beats IOPID" on an index means a smaller value, for every index, including the RMS torque
+(less effort); the verdicts count the (trajectory, signal) entries where FOPID's value is below
+IOPID's, here and in the paper.
+
+References
+----------
+Angel & Viola (2018), Tables 5-8, Figs. 10-16.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Mapping, Sequence
+
+from deltasim.batch import CONTROLLERS, RESULTS_FILE, read_manifest, read_results_csv
+from deltasim.errors import ConfigError
+from deltasim.executors import Executor, SerialExecutor
+from deltasim.metrics import INDEXES, INDEX_UNITS, load_paper_results
+from deltasim.scenarios import CONDITIONS
+
+__all__ = [
+    "TABLE_NUMBERS",
+    "FIGURE_KINDS",
+    "Verdict",
+    "verdicts",
+    "render_tables",
+    "render_summary",
+    "render_failures",
+    "render_figures",
+    "build_report",
+    "write_report",
+    "write_figures",
+]
+
+REPORT_FILE = "report.md"
+FIGURES_DIR = "figures"
+
+TABLE_NUMBERS = {"nominal": 5, "disturbance": 6, "payload": 7, "noise": 8}
+CONDITION_TITLES = {
+    "nominal": "nominal operating conditions",
+    "disturbance": "external disturbance in the applied torque (eq. 47)",
+    "payload": "critical payload at the mobile platform",
+    "noise": "random noise in the feedback loop",
+}
+FIGURE_KINDS = ("tracking", "spatial_error", "joint_error", "torque")
+FIGURE_TITLES = {"tracking": "tracking", "spatial_error": "spatial error", "joint_error": "joint error", "torque": "applied torque"}
+_PAPER_FIGURES = {
+    ("nominal", "tracking"): 10, ("nominal", "spatial_error"): 11, ("nominal", "joint_error"): 12,
+    ("nominal", "torque"): 13, ("disturbance", "tracking"): 14, ("payload", "tracking"): 15, ("noise", "tracking"): 16,
+}
+INDEX_LABELS = {
+    "rmse_position": "RMSE position error",
+    "rmse_joint": "RMSE joint error",
+    "rms_torque": "RMS applied torque",
+    "tracking_norm": "Individual tracking norm N",
+    "global_tracking_norm": "Global tracking norm N_total",
+}
+SIGNAL_LABELS = {"x": "X", "y": "Y", "z": "Z", "alpha1": "α1", "alpha2": "α2", "alpha3": "α3", "all": "all joints"}
+_CONTROLLER_LABELS = {"fopid": "FOPID", "iopid": "IOPID"}
+_COLORS = {"fopid": "C0", "iopid": "C3"}
+
+Results = Mapping[tuple[str, str, str, str, str], float]
+Paper = Mapping[tuple[str, str, str, str], tuple[float, float]]
+
+
+# -- numbers -------------------------------------------------------------------------------------
+def _fmt(value: float | None) -> str:
+    if value is None or not math.isfinite(value):
+        return "—"
+    return f"{value:.4g}" if abs(value) < 1000 else f"{value:.0f}"
+
+
+def _fmt_ratio(value: float | None) -> str:
+    return "—" if value is None or not math.isfinite(value) else f"{value:.3f}"
+
+
+def _ratio(fopid: float | None, iopid: float | None) -> float | None:
+    if fopid is None or iopid is None or iopid == 0:
+        return None
+    return fopid / iopid
+
+
+def _conditions(results: Results) -> list[str]:
+    present = {k[0] for k in results}
+    return [c for c in CONDITIONS if c in present]
+
+
+def _trajectories(results: Results, condition: str | None = None) -> list[str]:
+    return sorted({k[1] for k in results if condition is None or k[0] == condition})
+
+
+def _signals() -> list[tuple[str, str]]:
+    return [(index, signal) for index, signals in INDEXES.items() for signal in signals]
+
+
+TIE_TOLERANCE = 0.01
+"""Relative difference below which FOPID and IOPID count as tied (the paper prints 3-4 digits)."""
+
+
+def _compare(fopid: float, iopid: float, tolerance: float = TIE_TOLERANCE) -> int:
+    """-1 FOPID lower, 0 tie (within `tolerance` of IOPID), +1 FOPID higher."""
+    scale = max(abs(fopid), abs(iopid))
+    if scale == 0 or abs(fopid - iopid) <= tolerance * scale:
+        return 0
+    return -1 if fopid < iopid else 1
+
+
+@dataclass(frozen=True)
+class Tally:
+    """How FOPID compares with IOPID over some (trajectory, signal) entries."""
+
+    lower: int = 0
+    tie: int = 0
+    higher: int = 0
+
+    @property
+    def total(self) -> int:
+        return self.lower + self.tie + self.higher
+
+    @property
+    def word(self) -> str:
+        """"yes" (FOPID lower in every entry), "no" (higher in every one), "tie", "mixed" or "n/a"."""
+        if self.total == 0:
+            return "n/a"
+        for count, word in ((self.lower, "yes"), (self.higher, "no"), (self.tie, "tie")):
+            if count == self.total:
+                return word
+        return "mixed"
+
+    def describe(self) -> str:
+        if self.total == 0:
+            return "n/a"
+        if self.word != "mixed":
+            return f"{self.word} ({self.total}/{self.total})"
+        parts = [f"{n} {label}" for n, label in ((self.lower, "lower"), (self.tie, "tie"), (self.higher, "higher")) if n]
+        return "mixed: " + ", ".join(parts)
+
+    def add(self, comparison: int) -> "Tally":
+        return Tally(self.lower + (comparison < 0), self.tie + (comparison == 0), self.higher + (comparison > 0))
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """For one condition and index: does FOPID have the lower value than IOPID, here and in the paper?"""
+
+    condition: str
+    index: str
+    here: Tally
+    paper: Tally
+
+    @property
+    def agrees(self) -> bool | None:
+        if self.here.total == 0 or self.paper.total == 0:
+            return None
+        return self.here.word == self.paper.word
+
+
+def verdicts(results: Results, paper: Paper, tolerance: float = TIE_TOLERANCE) -> list[Verdict]:
+    """Does FOPID beat IOPID, per condition and index, here (on the trajectories run) and in the paper?
+
+    Entries within `tolerance` (relative) count as ties. The paper's tally is over the same
+    trajectories as ours, so both sides answer the same question.
+    """
+    out = []
+    for condition in _conditions(results):
+        trajectories = _trajectories(results, condition)
+        for index, signals in INDEXES.items():
+            here, there = Tally(), Tally()
+            for trajectory in trajectories:
+                for signal in signals:
+                    f = results.get((condition, trajectory, "fopid", index, signal))
+                    i = results.get((condition, trajectory, "iopid", index, signal))
+                    if f is not None and i is not None:
+                        here = here.add(_compare(f, i, tolerance))
+                    p = paper.get((condition, trajectory, index, signal))
+                    if p is not None:
+                        there = there.add(_compare(p[0], p[1], tolerance))
+            out.append(Verdict(condition, index, here, there))
+    return out
+
+
+# -- markdown ------------------------------------------------------------------------------------
+def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]], align: Sequence[str]) -> str:
+    marks = {"l": ":--", "r": "--:", "c": ":-:"}
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join(marks[a] for a in align) + "|"]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def render_condition_table(results: Results, paper: Paper, condition: str) -> str:
+    """One of Tables 5-8 in the paper's layout, ours beside the paper's, then the FOPID/IOPID ratios."""
+    trajectories = _trajectories(results, condition)
+    header = ["Performance index", "Signal"]
+    for t in trajectories:
+        header += [f"{t} FOPID ours", f"{t} FOPID paper", f"{t} IOPID ours", f"{t} IOPID paper"]
+    rows = []
+    ratio_rows = []
+    previous = None
+    for index, signal in _signals():
+        label = f"{INDEX_LABELS.get(index, index)} [{INDEX_UNITS.get(index, '')}]" if index != previous else ""
+        previous = index
+        row = [label, SIGNAL_LABELS.get(signal, signal)]
+        ratio_row = [label, SIGNAL_LABELS.get(signal, signal)]
+        for t in trajectories:
+            ours = {c: results.get((condition, t, c, index, signal)) for c in CONTROLLERS}
+            theirs = paper.get((condition, t, index, signal))
+            row += [_fmt(ours["fopid"]), _fmt(theirs[0] if theirs else None),
+                    _fmt(ours["iopid"]), _fmt(theirs[1] if theirs else None)]
+            ratio_row += [_fmt_ratio(_ratio(ours["fopid"], ours["iopid"])),
+                          _fmt_ratio(_ratio(*theirs) if theirs else None)]
+        rows.append(row)
+        ratio_rows.append(ratio_row)
+    main = _md_table(header, rows, "ll" + "r" * (4 * len(trajectories)))
+    ratio_header = ["Performance index", "Signal"] + [h for t in trajectories for h in (f"{t} ours", f"{t} paper")]
+    ratios = _md_table(ratio_header, ratio_rows, "ll" + "r" * (2 * len(trajectories)))
+    return f"{main}\n\nFOPID / IOPID (below 1: FOPID lower):\n\n{ratios}"
+
+
+def render_tables(results: Results, paper: Paper, heading: str = "##") -> str:
+    """Tables 5-8 (those of the conditions present in `results`), each with its ratio table."""
+    parts = []
+    for condition in _conditions(results):
+        number = TABLE_NUMBERS.get(condition)
+        title = f"Table {number}" if number else condition
+        parts.append(f"{heading} {title} — {CONDITION_TITLES.get(condition, condition)} (`{condition}`)\n\n"
+                     + render_condition_table(results, paper, condition))
+    return "\n\n".join(parts)
+
+
+def render_summary(results: Results, paper: Paper) -> str:
+    """The FOPID-vs-IOPID verdict table: per condition and index, here and in the paper."""
+    vs = verdicts(results, paper)
+    header = ["Condition", "Index", "FOPID lower here", "FOPID lower in the paper", "agree?"]
+    rows = []
+    for v in vs:
+        here = v.here.describe() if v.here.total else "n/a (runs missing)"
+        there = v.paper.describe()
+        agree = {True: "yes", False: "**no**", None: "—"}[v.agrees]
+        rows.append([v.condition, INDEX_LABELS.get(v.index, v.index), here, there, agree])
+    return _md_table(header, rows, "llllc")
+
+
+def render_failures(manifest: Mapping) -> str:
+    """The runs that did not complete, with the reason; "none" when all completed."""
+    failed = [r for r in manifest.get("runs", []) if r.get("status") != "ok"]
+    if not manifest.get("runs"):
+        return "No batch manifest (`batch.json`) found: run statuses unknown."
+    if not failed:
+        return f"None: all {len(manifest['runs'])} runs completed."
+    rows = [[f"`{r['run']}`", r["status"], r.get("reason", "").replace("|", "\\|")] for r in failed]
+    return (f"{len(failed)} of {len(manifest['runs'])} runs did not complete; their cells read —.\n\n"
+            + _md_table(["Run", "Status", "Reason"], rows, "lll"))
+
+
+def render_figures(conditions: Sequence[str], figure_base: str, available: set[str] | None = None) -> str:
+    """Markdown image links of the figures of each condition (`figure_base`: path from the document)."""
+    parts = []
+    for condition in conditions:
+        links = []
+        for kind in FIGURE_KINDS:
+            name = f"{condition}_{kind}.png"
+            if available is not None and name not in available:
+                continue
+            number = _PAPER_FIGURES.get((condition, kind))
+            cf = f" (cf. Fig. {number})" if number else ""
+            links.append(f"![{condition} {FIGURE_TITLES[kind]}{cf}]({figure_base}/{name})")
+        if links:
+            parts.append(f"**{condition}**\n\n" + "\n".join(links))
+    return "\n\n".join(parts)
+
+
+def _settings_line(manifest: Mapping) -> str:
+    s = manifest.get("settings", {})
+    if not s:
+        return ""
+    sc = s.get("scenario", {})
+    return (f"Seed {s.get('seed')}; gains `{s.get('gains_source')}`; CTC parameters `{s.get('parameters_source')}`; "
+            f"FOPID derivative on `{s.get('fopid_derivative')}`; disturbance {sc.get('disturbance_amplitude_nm', 0):.3g}·e^(−"
+            f"{sc.get('disturbance_decay_1_s')}t)·sin({sc.get('disturbance_frequency_rad_s')}t) N·m from "
+            f"t = {sc.get('disturbance_start_s')} s for {sc.get('disturbance_duration_s')} s; payload {sc.get('payload_kg')} kg; "
+            f"noise ±{sc.get('noise_amplitude_deg')}° drawn at {sc.get('noise_rate_hz'):g} Hz, velocity from "
+            f"`{sc.get('velocity_source')}`. {len(manifest.get('runs', []))} runs, {manifest.get('wall_time_s')} s wall "
+            f"on {s.get('workers')} worker(s) ({s.get('executor')}).")
+
+
+def build_report(out_dir: str | Path, figure_base: str = FIGURES_DIR, paper: Paper | None = None,
+                 title: str | None = None, heading: str = "##") -> str:
+    """The report's markdown for a batch folder (figure links relative to the document: `figure_base`)."""
+    out = Path(out_dir)
+    results = read_results_csv(out / RESULTS_FILE)
+    manifest = read_manifest(out)
+    paper = load_paper_results() if paper is None else paper
+    conditions = [c for c in CONDITIONS if c in {r["condition"] for r in manifest.get("runs", [])}] or _conditions(results)
+    figure_dir = out / FIGURES_DIR
+    available = {p.name for p in figure_dir.glob("*.png")} if figure_dir.is_dir() else set()
+    parts = [
+        f"# {title or 'Robustness batch: ours beside Angel & Viola (2018), Tables 5-8'}",
+        _settings_line(manifest),
+        f"{heading} FOPID vs IOPID\n\nFor each condition and index: in how many (trajectory, signal) entries FOPID's value "
+        "is below IOPID's (for the RMS torque: less effort), here and in the paper; values within "
+        f"{TIE_TOLERANCE:.0%} of each other count as a tie.\n\n" + render_summary(results, paper),
+        f"{heading} Runs that did not complete\n\n" + render_failures(manifest),
+        render_tables(results, paper, heading=heading),
+    ]
+    figures = render_figures(conditions, figure_base, available)
+    if figures:
+        parts.append(f"{heading} Figures (cf. Figs. 10-16)\n\nBlue FOPID, red IOPID, dashed black the reference; one column per trajectory.\n\n" + figures)
+    return "\n\n".join(p for p in parts if p) + "\n"
+
+
+# -- figures -------------------------------------------------------------------------------------
+PLOT_POINTS = 4000
+"""Samples drawn per curve at most (T1's 18 s at 1 kHz is drawn every 5 ms, the authors' planner rate)."""
+
+
+def _stride(run) -> int:
+    return max(1, -(-len(run) // PLOT_POINTS))
+
+
+@dataclass(frozen=True)
+class FigureJob:
+    """The figures of one condition: which logs to read and where to write (for an executor)."""
+
+    out_dir: Path
+    condition: str
+    trajectories: tuple[str, ...]
+    logs: tuple[tuple[str, str, str], ...]  # (trajectory, controller, log file name)
+
+
+def plot_condition(job: FigureJob) -> list[Path]:
+    """Write ``figures/<condition>_{tracking,spatial_error,joint_error,torque}.png`` (worker function)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from deltasim.logs import read_run
+
+    runs = {}
+    for trajectory, controller, name in job.logs:  # read whole (the log is the record), drawn decimated
+        runs[(trajectory, controller)] = read_run(job.out_dir / name)
+    trajectories = job.trajectories
+    ncol = len(trajectories)
+    figure_dir = job.out_dir / FIGURES_DIR
+    figure_dir.mkdir(parents=True, exist_ok=True)
+    label = f"{job.condition}"
+    paths = []
+
+    def save(fig, kind):
+        number = _PAPER_FIGURES.get((job.condition, kind))
+        fig.suptitle(f"{FIGURE_TITLES[kind]}, {label}" + (f" (cf. Fig. {number})" if number else ""))
+        fig.tight_layout()
+        path = figure_dir / f"{job.condition}_{kind}.png"
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        paths.append(path)
+
+    # tracking, 3D
+    fig = plt.figure(figsize=(4.6 * ncol, 4.4))
+    for c, t in enumerate(trajectories):
+        ax = fig.add_subplot(1, ncol, c + 1, projection="3d")
+        reference_drawn = False
+        for ctrl in CONTROLLERS:
+            run = runs.get((t, ctrl))
+            if run is None:
+                continue
+            if not reference_drawn:
+                r = run.reference_position_mm[::_stride(run)]
+                ax.plot(r[:, 0], r[:, 1], r[:, 2], "k--", lw=0.8, label="reference")
+                reference_drawn = True
+            p = run.platform_position_mm[::_stride(run)]
+            ax.plot(p[:, 0], p[:, 1], p[:, 2], _COLORS[ctrl], lw=0.9, label=_CONTROLLER_LABELS[ctrl])
+        ax.set_title(t)
+        ax.set_xlabel("x [mm]")
+        ax.set_ylabel("y [mm]")
+        ax.set_zlabel("z [mm]")
+        ax.invert_zaxis()
+        if c == 0:
+            ax.legend(loc="upper left", fontsize=7)
+    save(fig, "tracking")
+
+    def grid(kind, ylabel, values):
+        fig, axes = plt.subplots(3, ncol, sharex="col", figsize=(4.6 * ncol, 6.2), squeeze=False)
+        for c, t in enumerate(trajectories):
+            for ctrl in CONTROLLERS:
+                run = runs.get((t, ctrl))
+                if run is None:
+                    continue
+                k = _stride(run)
+                y = values(run)[::k]
+                for i in range(3):
+                    axes[i][c].plot(run.time_s[::k], y[:, i], _COLORS[ctrl], lw=0.6, label=_CONTROLLER_LABELS[ctrl])
+            axes[0][c].set_title(t)
+            axes[-1][c].set_xlabel("t [s]")
+            for i in range(3):
+                axes[i][c].grid(alpha=0.3)
+                if c == 0:
+                    axes[i][c].set_ylabel(ylabel(i))
+        axes[0][0].legend(loc="upper right", fontsize=7)
+        save(fig, kind)
+
+    grid("spatial_error", lambda i: f"e_{'xyz'[i]} [mm]", lambda r: r.reference_position_mm - r.platform_position_mm)
+    grid("joint_error", lambda i: f"e_α{i + 1} [deg]", lambda r: np.degrees(r.reference_alpha_rad - r.alpha_rad))
+    grid("torque", lambda i: f"τ{i + 1} [N·m]", lambda r: r.torque_nm)
+    return paths
+
+
+def write_figures(out_dir: str | Path, executor: Executor | None = None) -> list[Path]:
+    """Draw every condition's figures from the logs of its completed runs (one executor job per condition)."""
+    out = Path(out_dir)
+    manifest = read_manifest(out)
+    jobs = []
+    for condition in CONDITIONS:
+        runs = [r for r in manifest.get("runs", []) if r["condition"] == condition and r["status"] == "ok" and r.get("log")]
+        if runs:
+            trajectories = tuple(sorted({r["trajectory"] for r in runs}))
+            jobs.append(FigureJob(out, condition, trajectories,
+                                  tuple((r["trajectory"], r["controller"], r["log"]) for r in runs)))
+    paths: list[Path] = []
+    for result in (executor or SerialExecutor()).map_unordered(plot_condition, jobs):
+        paths.extend(result)
+    return sorted(paths)
+
+
+def write_report(out_dir: str | Path, executor: Executor | None = None, figures: bool = True,
+                 paper: Paper | None = None) -> Path:
+    """Write ``report.md`` (and, with `figures`, ``figures/*.png``) for a batch folder; returns the report's path.
+
+    Raises
+    ------
+    ConfigError
+        If the folder has no readable ``results.csv``.
+    """
+    out = Path(out_dir)
+    if not (out / RESULTS_FILE).exists():
+        raise ConfigError(f"{out}: no {RESULTS_FILE} (run `deltasim batch --out {out}` first)")
+    if figures:
+        write_figures(out, executor)
+    path = out / REPORT_FILE
+    path.write_text(build_report(out, paper=paper))
+    return path
+
