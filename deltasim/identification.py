@@ -52,6 +52,7 @@ import numpy as np
 
 from deltasim.dynamics import (
     FRICTION_PARAMETER_NAME,
+    PAPER_JOINT_COLUMNS,
     DynamicState,
     PaperModel,
     ParameterSet,
@@ -258,16 +259,19 @@ def condition_number(regressor: np.ndarray, scaled: bool = True) -> float:
     return float(s[0] / s[-1]) if s[-1] > 0 else math.inf
 
 
-EXCITATION_FLOORS = {"alpha_ddot": 1e-2, "alpha_dot": 1e-3}
-"""RMS below which a velocity- or acceleration-driven column counts as not excited (rad/s²,
-rad/s): about 1/100 of what the slowest planned segment produces. A robot standing still under
-feedback still jitters by ~1e-4 rad/s², enough to make the column numerically independent,
-but not to measure an inertia."""
+EXCITATION_FLOORS = {"alpha_ddot": 1e-2, "alpha_dot": 1e-3, "position_mm": 0.1}
+"""RMS below which a column counts as not excited: α̈ (rad/s²), α̇ (rad/s), and the paper
+model's platform-position columns x sin α, y sin α (mm). About 1/100 of what T1 produces. A
+robot standing still under feedback still jitters (~1e-4 rad/s², ~1e-6 mm), enough to make such
+a column numerically independent once scaled, not enough to measure its parameter."""
 
 
 def _column_kinds(model) -> list[str]:
     if model.name == "paper":
-        return ["alpha_ddot"] + ["geometric"] * 13
+        kinds = ["alpha_ddot"] + ["geometric"] * 13
+        for ia, ib, _, _ in PAPER_JOINT_COLUMNS:
+            kinds[ia] = kinds[ib] = "position_mm"
+        return kinds
     kinds = ["alpha_ddot", "geometric", "geometric"]
     if getattr(model, "friction", False):
         kinds.append("alpha_dot")
@@ -290,7 +294,8 @@ def check_excitation(model, regressor: np.ndarray, source: str = "log") -> None:
     if weak:
         raise IdentificationError(
             f"{source}: not enough excitation for the {model.name} model: {', '.join(weak)} not excited "
-            f"(the robot barely moves, RMS of the driving signal below its floor); log a run along a moving trajectory such as T1")
+            f"(RMS of what drives them below its floor: α̈ 0.01 rad/s², α̇ 0.001 rad/s, x sin α / y sin α 0.1 mm); "
+            f"log a run that moves every joint and the platform in x and y, such as T1")
     scaled = a / np.linalg.norm(a, axis=0)
     _, s, vt = np.linalg.svd(scaled, full_matrices=False)
     null = vt[s < _RANK_TOLERANCE * s[0]]
