@@ -1,0 +1,435 @@
+"""`deltasim replay LOG.mcap`: show, render, plot, re-score or describe a run from its log alone.
+
+The log is the only input: the robot is posed from the logged joint angles (platform position by
+forward kinematics, every loop closed by `modelgen.closed_chain_qpos`), the figures and the
+performance indexes are computed from the logged channels, and the description comes from the
+log's metadata and status. A truncated or unfinished log replays the steps it holds, with a note
+that it is incomplete.
+
+Modes (any combination; none of them opens the MuJoCo viewer):
+
+- ``--info``: duration, status, channels (schema, message count), scenario, controller, gains, seed.
+- ``--metrics``: eq. (43)-(46) from the log, compared with ``<log stem>.metrics.json`` if present.
+- ``--plot``: the run's figures (Figs. 10-13) as PNG.
+- ``--video out.mp4``: offscreen rendering (EGL when there is no display) with the reference path
+  (green) and the platform's path so far (orange); frame k shows the last logged step at or
+  before t0 + k * speed / fps, and there are ``video_frame_count`` frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from deltasim.errors import ConfigError, LogError
+
+__all__ = [
+    "add_parser",
+    "cmd_replay",
+    "has_display",
+    "log_duration_s",
+    "video_frame_count",
+    "video_frame_steps",
+    "replay_qpos",
+    "render_video",
+    "format_info",
+    "compare_indexes",
+]
+
+EXIT_OK, EXIT_FAILED, EXIT_INPUT = 0, 1, 2
+MAX_VIDEO_SIDE_PX = 4096
+PATH_SEGMENTS = 300
+"""The paths drawn in the video and the viewer use at most this many segments each."""
+PATH_RADIUS_M = 0.0025
+REFERENCE_RGBA = (0.1, 0.85, 0.3, 1.0)
+PLATFORM_PATH_RGBA = (1.0, 0.55, 0.1, 1.0)
+METRICS_RELATIVE_TOLERANCE = 1e-12
+"""Replay indexes are computed from the exact floats the run logged, so they agree to round-off."""
+
+
+def has_display() -> bool:
+    """True when an X11 or Wayland display is available for the MuJoCo viewer."""
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+if not has_display():
+    # MuJoCo picks its OpenGL backend when it is first imported; headless, only EGL works here.
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+
+
+# -- what a log holds --------------------------------------------------------------------------
+def _control_period_s(run) -> float:
+    dt = run.metadata.get("control_period_s") if isinstance(run.metadata, dict) else None
+    if isinstance(dt, (int, float)) and dt > 0:
+        return float(dt)
+    if len(run) > 1:
+        return float(np.median(np.diff(run.time_s)))
+    return 0.001
+
+
+def log_duration_s(run) -> float:
+    """Time the logged steps cover: (number of steps) × control period (0 for an empty log)."""
+    if len(run) == 0:
+        return 0.0
+    return float(run.time_s[-1] - run.time_s[0]) + _control_period_s(run)
+
+
+def video_frame_count(duration_s: float, fps: float, speed: float = 1.0) -> int:
+    """Frames of a replay video: ceil(duration × fps / speed), at least 1.
+
+    The video lasts duration / speed seconds; frame k shows log time t0 + k · speed / fps.
+    """
+    if not (fps > 0 and speed > 0):
+        raise ConfigError(f"fps and speed must be positive, got fps={fps!r}, speed={speed!r}")
+    # 1e-9: a duration of exactly k frames must not round up to k + 1.
+    return max(1, math.ceil(duration_s * fps / speed - 1e-9))
+
+
+def video_frame_steps(time_s: np.ndarray, fps: float, speed: float, duration_s: float) -> np.ndarray:
+    """Index of the logged step each video frame shows (the last step at or before its time)."""
+    n = video_frame_count(duration_s, fps, speed)
+    frame_times = time_s[0] + np.arange(n) * (speed / fps)
+    steps = np.searchsorted(time_s, frame_times + 1e-9, side="right") - 1
+    return np.clip(steps, 0, len(time_s) - 1)
+
+
+def _replay_plant(run):
+    """The plant the run simulated (geometry and payload from the log's metadata)."""
+    from deltasim.geometry import PAPER_GEOMETRY, DeltaGeometry
+    from deltasim.plant import DeltaPlant
+    from deltasim.scenarios import Scenario
+
+    meta = run.metadata if isinstance(run.metadata, dict) else {}
+    try:
+        geometry = DeltaGeometry.from_dict(meta["geometry"]) if "geometry" in meta else PAPER_GEOMETRY
+        scenario = Scenario.from_dict(meta["scenario"]) if "scenario" in meta else Scenario()
+    except (TypeError, ValueError) as exc:
+        raise LogError(f"{run.path}: metadata does not describe a plant: {str(exc).splitlines()[0]}") from None
+    return DeltaPlant(geometry, payload_kg=scenario.plant_payload_kg)
+
+
+def replay_qpos(plant, alpha_rad: np.ndarray, fallback_position_mm: np.ndarray) -> np.ndarray:
+    """qpos rows posing the model at logged joint angles (N, 3), every loop closed.
+
+    The platform position is the forward kinematics of the angles; where they admit no assembly
+    (a run at the edge of divergence) the logged MuJoCo platform position is used instead.
+    """
+    from deltasim.errors import WorkspaceError
+    from deltasim.modelgen import closed_chain_qpos
+
+    kin, geometry = plant.kinematics, plant.geometry
+    alpha = np.asarray(alpha_rad, float).reshape(-1, 3)
+    fallback = np.asarray(fallback_position_mm, float).reshape(-1, 3) / 1e3
+    rows = np.empty((alpha.shape[0], plant.model.nq))
+    for i in range(alpha.shape[0]):
+        try:
+            position = kin.forward(alpha[i])
+        except WorkspaceError:
+            position = fallback[i]
+        if not np.all(np.isfinite(position)):
+            position = fallback[i]
+        rows[i] = closed_chain_qpos(geometry, position, kin)
+    return rows
+
+
+def _path_points_world(plant, position_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(indices into the log, world points in m) of a path decimated to PATH_SEGMENTS segments."""
+    from deltasim.modelgen import base_to_world
+
+    n = position_mm.shape[0]
+    index = np.unique(np.linspace(0, n - 1, min(n, PATH_SEGMENTS + 1)).round().astype(int))
+    points = base_to_world(plant.geometry, np.asarray(position_mm, float)[index] / 1e3)
+    finite = np.all(np.isfinite(points), axis=1)
+    return index[finite], points[finite]
+
+
+def _add_path(scene, points: np.ndarray, rgba, radius_m: float = PATH_RADIUS_M) -> None:
+    """Append a polyline of capsules to an mjvScene (stops quietly when the scene is full)."""
+    rgba = np.asarray(rgba, np.float32)
+    size = np.zeros(3)
+    pos = np.zeros(3)
+    mat = np.eye(3).reshape(-1)
+    for a, b in zip(points[:-1], points[1:]):
+        if scene.ngeom >= scene.maxgeom:
+            return
+        geom = scene.geoms[scene.ngeom]
+        mujoco.mjv_initGeom(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, size, pos, mat, rgba)
+        mujoco.mjv_connector(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, radius_m, a, b)
+        scene.ngeom += 1
+
+
+def _default_camera(plant) -> mujoco.MjvCamera:
+    from deltasim.kinematics import home_position_m
+    from deltasim.modelgen import base_to_world
+
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+    # Look between the base and a little below home, from the front-right, slightly above.
+    home_world = base_to_world(plant.geometry, home_position_m())
+    cam.lookat[:] = (0.0, 0.0, 0.5 * (home_world[2] + plant.geometry.base_height_m) - 0.05)
+    cam.distance = 1.2
+    cam.azimuth = 135.0
+    cam.elevation = -15.0
+    return cam
+
+
+def _offscreen_renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Renderer:
+    from mujoco.rendering.classic import gl_context
+
+    if not has_display():
+        from mujoco.egl import GLContext as EGLContext
+
+        if getattr(gl_context, "GLContext", None) is not EGLContext:
+            # mujoco was imported (by another deltasim module) before MUJOCO_GL could be set,
+            # and chose a windowed backend that cannot work without a display.
+            gl_context.GLContext = EGLContext
+    model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), width)
+    model.vis.global_.offheight = max(int(model.vis.global_.offheight), height)
+    try:
+        renderer = mujoco.Renderer(model, height=height, width=width)
+    except Exception as exc:  # GL context errors come in many types
+        raise ConfigError(f"offscreen rendering is not available ({type(exc).__name__}: "
+                          f"{str(exc).strip().splitlines()[0] if str(exc).strip() else 'no detail'}); "
+                          f"try MUJOCO_GL=egl") from None
+    # Mesa's software renderer spends two thirds of a frame on shadows and the floor's reflection.
+    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+    return renderer
+
+
+def render_video(run, out_path: str | Path, fps: float = 30.0, width: int = 640, height: int = 480,
+                 speed: float = 1.0, progress=None) -> tuple[Path, int, float]:
+    """Render the logged motion to `out_path` (MP4, H.264); returns (path, frames, wall seconds)."""
+    try:
+        import imageio.v2 as imageio
+    except ImportError:
+        raise ConfigError("--video needs imageio and imageio-ffmpeg (pip install 'deltasim[video]')") from None
+    _check_video_options(fps, width, height, speed)
+    if len(run) == 0:
+        raise LogError(f"{run.path}: holds no control step; nothing to render")
+    started = time.perf_counter()
+    plant = _replay_plant(run)
+    model, data = plant.model, plant.data
+    steps = video_frame_steps(run.time_s, fps, speed, log_duration_s(run))
+    qpos = replay_qpos(plant, run.alpha_rad[steps], run.platform_position_mm[steps])
+    _, reference_world = _path_points_world(plant, run.reference_position_mm)
+    path_index, platform_world = _path_points_world(plant, run.platform_position_mm)
+    camera = _default_camera(plant)
+    renderer = _offscreen_renderer(model, width, height)
+    out_path = Path(out_path)
+    if out_path.parent and not out_path.parent.exists():
+        raise ConfigError(f"--video: folder {out_path.parent} does not exist")
+    try:
+        # macro_block_size 2: any even size is written as is (H.264 with yuv420p needs even sides).
+        writer = imageio.get_writer(out_path, fps=fps, codec="libx264", macro_block_size=2,
+                                    ffmpeg_log_level="error", pixelformat="yuv420p")
+    except Exception as exc:
+        raise ConfigError(f"--video: cannot write {out_path}: {str(exc).splitlines()[0]}") from None
+    try:
+        for k, step in enumerate(steps.tolist()):
+            data.qpos[:] = qpos[k]
+            mujoco.mj_forward(model, data)
+            renderer.update_scene(data, camera=camera)
+            _add_path(renderer.scene, reference_world, REFERENCE_RGBA)
+            shown = int(np.searchsorted(path_index, step, side="right"))
+            _add_path(renderer.scene, platform_world[:shown], PLATFORM_PATH_RGBA, 0.8 * PATH_RADIUS_M)
+            writer.append_data(renderer.render())
+            if progress is not None:
+                progress((k + 1) / len(steps))
+    finally:
+        writer.close()
+        renderer.close()
+    return out_path, len(steps), time.perf_counter() - started
+
+
+def _check_video_options(fps: float, width: int, height: int, speed: float) -> None:
+    if not (math.isfinite(fps) and fps > 0):
+        raise ConfigError(f"--fps must be a positive number, got {fps!r}")
+    if not (math.isfinite(speed) and speed > 0):
+        raise ConfigError(f"--speed must be a positive number, got {speed!r}")
+    for name, value in (("--width", width), ("--height", height)):
+        if not (16 <= value <= MAX_VIDEO_SIDE_PX) or value % 2:
+            raise ConfigError(f"{name} must be an even number of pixels in [16, {MAX_VIDEO_SIDE_PX}], got {value}")
+
+
+# -- viewer ------------------------------------------------------------------------------------
+def view(run, speed: float = 1.0) -> int:
+    """Replay in the MuJoCo viewer at real time × speed; the last pose stays until the window closes."""
+    if not (math.isfinite(speed) and speed > 0):
+        raise ConfigError(f"--speed must be a positive number, got {speed!r}")
+    if len(run) == 0:
+        raise LogError(f"{run.path}: holds no control step; nothing to replay")
+    import mujoco.viewer
+
+    plant = _replay_plant(run)
+    model, data = plant.model, plant.data
+    frame_rate_hz = 60.0
+    steps = video_frame_steps(run.time_s, frame_rate_hz, speed, log_duration_s(run))
+    qpos = replay_qpos(plant, run.alpha_rad[steps], run.platform_position_mm[steps])
+    _, reference_world = _path_points_world(plant, run.reference_position_mm)
+    with mujoco.viewer.launch_passive(model, data) as viewer:
+        with viewer.lock():
+            viewer.user_scn.ngeom = 0
+            _add_path(viewer.user_scn, reference_world, REFERENCE_RGBA)
+        start = time.perf_counter()
+        while viewer.is_running():
+            k = min(int((time.perf_counter() - start) * frame_rate_hz), len(steps) - 1)
+            with viewer.lock():
+                data.qpos[:] = qpos[k]
+                mujoco.mj_forward(model, data)
+            viewer.sync()
+            time.sleep(1.0 / frame_rate_hz)
+    return EXIT_OK
+
+
+# -- info and metrics --------------------------------------------------------------------------
+def _compact(value) -> str:
+    return json.dumps(value, separators=(", ", ": "), sort_keys=True)
+
+
+def format_info(run) -> str:
+    """Human-readable description of a log: status, duration, run identity, channels."""
+    meta = run.metadata if isinstance(run.metadata, dict) else {}
+    n = len(run)
+    lines = [f"log:         {run.path}"]
+    lines.append("status:      complete" if run.complete else f"status:      INCOMPLETE: {run.reason}")
+    if n:
+        lines.append(f"duration:    {log_duration_s(run):.3f} s ({n} steps, t = {run.time_s[0]:.3f} to {run.time_s[-1]:.3f} s)")
+    else:
+        lines.append("duration:    0 s (no control step logged)")
+    if run.end_time_s is not None:
+        lines.append(f"end time:    {run.end_time_s:.3f} s (from the status record)")
+    trajectory = meta.get("trajectory")
+    if isinstance(trajectory, dict):
+        waypoints = trajectory.get("waypoints_mm") or trajectory.get("waypoints_m") or []
+        lines.append(f"trajectory:  {trajectory.get('name', '?')} ({len(waypoints)} waypoints)")
+    for label, key in (("run", "run"), ("controller", "controller"), ("fopid D", "fopid_derivative"),
+                       ("gains from", "gains_source"), ("gains", "gains"), ("parameters", "parameters"),
+                       ("scenario", "scenario"), ("seed", "seed"), ("period", "control_period_s"),
+                       ("versions", "versions")):
+        if key in meta:
+            value = meta[key]
+            text = _compact(value) if isinstance(value, (dict, list)) else str(value)
+            if key == "parameters" and isinstance(value, dict):
+                text = f"{value.get('source', value.get('model', '?'))} ({value.get('model', '?')} model)"
+            if key == "control_period_s":
+                text += " s"
+            lines.append(f"{label + ':':<12} {text}")
+    lines.append("channels:")
+    width = max((len(t) for t in run.channels), default=0)
+    for topic, (schema, count) in run.channels.items():
+        lines.append(f"  {topic:<{width}}  {schema:<28} {count} messages")
+    return "\n".join(lines)
+
+
+def compare_indexes(replayed: dict, recorded: dict, rtol: float = METRICS_RELATIVE_TOLERANCE) -> list[str]:
+    """Entries of two index tables that differ by more than `rtol` (relative), as text lines."""
+    problems = []
+    for index in sorted(set(replayed) | set(recorded)):
+        a, b = replayed.get(index, {}), recorded.get(index, {})
+        for signal in sorted(set(a) | set(b)):
+            if signal not in a or signal not in b:
+                problems.append(f"{index}.{signal}: only in {'the log' if signal in a else 'the metrics file'}")
+                continue
+            x, y = float(a[signal]), float(b[signal])
+            if not (x == y or abs(x - y) <= rtol * max(abs(x), abs(y))):
+                problems.append(f"{index}.{signal}: log {x!r} vs metrics file {y!r}")
+    return problems
+
+
+def _metrics_file(log_path: Path) -> Path:
+    return log_path.with_name(log_path.stem + ".metrics.json")
+
+
+# -- CLI ---------------------------------------------------------------------------------------
+def add_parser(sub) -> argparse.ArgumentParser:
+    """Register `deltasim replay` on the CLI's subparsers."""
+    p = sub.add_parser(
+        "replay", help="replay a run log: MuJoCo viewer, --video, --plot, --metrics, --info",
+        description="Replay a run from its MCAP log alone. Without --video/--plot/--metrics/--info "
+                    "the MuJoCo viewer shows the motion (needs a display).")
+    p.add_argument("log", type=Path, help="run log (.mcap) written by `deltasim run`")
+    p.add_argument("--video", type=Path, metavar="OUT.mp4", help="render the run offscreen to an MP4 file")
+    p.add_argument("--fps", type=float, default=30.0, help="video frame rate (default %(default)g)")
+    p.add_argument("--width", type=int, default=640, help="video width in pixels, even (default %(default)s)")
+    p.add_argument("--height", type=int, default=480, help="video height in pixels, even (default %(default)s)")
+    p.add_argument("--speed", type=float, default=1.0, help="replay speed factor: 2 = twice real time (default %(default)g)")
+    p.add_argument("--plot", action="store_true", help="write the run's figures (Figs. 10-13) as PNG")
+    p.add_argument("--out", type=Path, default=None, help="folder for --plot figures (default: the log's folder)")
+    p.add_argument("--metrics", action="store_true", help="recompute the performance indexes from the log and print them")
+    p.add_argument("--info", action="store_true", help="print duration, status, channels, scenario, controller, gains, seed")
+    p.set_defaults(handler=cmd_replay)
+    return p
+
+
+def cmd_replay(args) -> int:
+    """Handler of `deltasim replay`."""
+    from deltasim.logs import read_run
+
+    log_path = Path(args.log)
+    if not log_path.exists():
+        raise LogError(f"{log_path}: no such file")
+    if args.video is not None:
+        _check_video_options(args.fps, args.width, args.height, args.speed)
+    run = read_run(log_path)
+    if not run.complete:
+        print(f"deltasim: note: {log_path} is incomplete ({run.reason}); replaying the {len(run)} steps it holds",
+              file=sys.stderr)
+    status = EXIT_OK
+    if args.info:
+        print(format_info(run))
+    if args.metrics:
+        status = max(status, _print_metrics(run, log_path))
+    if args.plot:
+        from deltasim.plots import plot_run, series_from_log
+
+        if len(run) == 0:
+            raise LogError(f"{log_path}: holds no control step; nothing to plot")
+        out = args.out if args.out is not None else log_path.parent
+        for path in plot_run(series_from_log(run), out, log_path.stem, title=log_path.stem):
+            print(f"figure:  {path}")
+    if args.video is not None:
+        path, frames, wall_s = render_video(run, args.video, args.fps, args.width, args.height, args.speed)
+        print(f"video:   {path} ({frames} frames, {args.width}x{args.height} at {args.fps:g} fps, "
+              f"speed {args.speed:g}; rendered in {wall_s:.1f} s)")
+    if not (args.info or args.metrics or args.plot or args.video is not None):
+        if not has_display():
+            print("deltasim: no display (DISPLAY is not set) for the MuJoCo viewer; "
+                  "render offscreen instead with --video out.mp4", file=sys.stderr)
+            return EXIT_INPUT
+        return view(run, args.speed)
+    return status
+
+
+def _print_metrics(run, log_path: Path) -> int:
+    from deltasim.metrics import format_table, indexes_from_log
+
+    if len(run) == 0:
+        raise LogError(f"{log_path}: holds no control step; no index to compute")
+    indexes = indexes_from_log(run)
+    print(format_table(indexes))
+    recorded_path = _metrics_file(log_path)
+    if not recorded_path.exists():
+        print(f"metrics file: {recorded_path.name} not found (nothing to compare)")
+        return EXIT_OK
+    try:
+        recorded = json.loads(recorded_path.read_text())["indexes"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ConfigError(f"{recorded_path}: not a metrics file: {exc}") from None
+    problems = compare_indexes(indexes, recorded)
+    if problems:
+        print(f"metrics file: {recorded_path.name} DIFFERS from the log in {len(problems)} value(s):")
+        for line in problems:
+            print(f"  {line}")
+        return EXIT_FAILED
+    print(f"metrics file: {recorded_path.name} matches (relative tolerance {METRICS_RELATIVE_TOLERANCE:g})")
+    return EXIT_OK
