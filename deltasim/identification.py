@@ -514,12 +514,15 @@ def identify(
     )
 
 
-def write_parameter_file(result: IdentificationResult, path: str | Path) -> Path:
-    """Write the parameter file (`IdentificationResult.to_dict`) as indented JSON."""
+def write_parameter_file(result: IdentificationResult, path: str | Path, command: str | None = None) -> Path:
+    """Write the parameter file (`IdentificationResult.to_dict`, plus the command) as indented JSON."""
     path = Path(path)
     if path.parent and not path.parent.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result.to_dict(), indent=2) + "\n")
+    doc = result.to_dict()
+    if command is not None:
+        doc["command"] = command
+    path.write_text(json.dumps(doc, indent=2) + "\n")
     return path
 
 
@@ -605,6 +608,18 @@ def add_parser(sub) -> None:
     p.set_defaults(handler=cmd_identify)
 
 
+def _options_of(args: argparse.Namespace) -> list[str]:
+    """The options that shaped the result, as command-line words (for the file's provenance)."""
+    words = ["--model", args.model, "--method", args.method]
+    if args.validate:
+        words += ["--validate", str(args.validate)]
+    if args.method == "rls":
+        words += ["--forgetting", f"{args.forgetting:g}", "--initial-covariance", f"{args.initial_covariance:g}"]
+    words += ["--window", str(args.window), "--polyorder", str(args.polyorder)]
+    words += ["--friction"] * bool(args.friction) + ["--raw-torque"] * bool(args.raw_torque)
+    return words
+
+
 def cmd_identify(args: argparse.Namespace) -> int:
     """Handler of `deltasim identify`: identify, print, write the parameter file (and plot)."""
     filt = DifferentiationFilter(args.window, args.polyorder, filter_torque=not args.raw_torque)
@@ -618,7 +633,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
     print(format_estimates(result))
     print(format_nrmse(result))
     out = args.out or args.log.with_name(f"{args.log.stem}_{result.model}.json")
-    write_parameter_file(result, out)
+    write_parameter_file(result, out, command=" ".join(["deltasim identify", str(args.log)] + _options_of(args)))
     print(f"parameters: {out}")
     if args.plot:
         print(f"figure:     {plot_predictions(result, out.with_suffix('.png'))}")
