@@ -1,0 +1,209 @@
+"""`deltasim replay`: video frame count and size, metrics equal to the run's, info, bad input."""
+
+import json
+import math
+
+import mujoco
+import numpy as np
+import pytest
+from mcap.writer import Writer
+
+from deltasim.cli import EXIT_INPUT, main
+from deltasim.logs import CHANNEL_SCHEMAS, read_run
+from deltasim.metrics import indexes_from_log
+from deltasim.plant import DeltaPlant
+from deltasim.replay import compare_indexes, log_duration_s, replay_qpos, video_frame_count, video_frame_steps
+from deltasim.simulate import RunConfig, simulate, write_metrics
+from deltasim.trajectory import TrajectorySpec
+
+SHORT = TrajectorySpec(name="short", waypoints_m=((0.0, 0.0, 0.36), (0.06, 0.0, 0.40)))
+
+
+@pytest.fixture(scope="module")
+def run_files(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("replay")
+    log = folder / "short_fopid.mcap"
+    result = simulate(RunConfig(SHORT, seed=11), log_path=log)
+    metrics = write_metrics(result, folder / "short_fopid.metrics.json")
+    return log, metrics, result
+
+
+def _one_line_error(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert err and err.count("\n") == 0, err
+    assert "Traceback" not in err
+    return err
+
+
+@pytest.mark.parametrize("duration_s, fps, speed, frames", [
+    (1.0, 10, 1.0, 10),    # exactly 10 frame periods: no extra frame
+    (0.988, 30, 1.0, 30),  # ceil(29.64)
+    (1.0, 10, 2.0, 5),     # twice as fast: half the frames
+    (1.0, 10, 0.5, 20),
+    (0.0005, 30, 1.0, 1),  # at least one frame
+])
+def test_frame_count(duration_s, fps, speed, frames):
+    assert video_frame_count(duration_s, fps, speed) == frames
+
+
+def test_frames_show_the_step_at_their_time():
+    t_s = np.arange(1000) * 1e-3
+    steps = video_frame_steps(t_s, fps=10, speed=2.0, duration_s=1.0)
+    assert steps.tolist() == [0, 200, 400, 600, 800]
+
+
+def test_replay_pose_matches_the_logged_platform(run_files):
+    # FK of the logged angles, loops closed: the model's platform is where MuJoCo had it
+    log, _, _ = run_files
+    run = read_run(log)
+    plant = DeltaPlant()
+    index = np.array([0, len(run) // 2, len(run) - 1])
+    qpos = replay_qpos(plant, run.alpha_rad[index], run.platform_position_mm[index])
+    for row, i in zip(qpos, index):
+        plant.data.qpos[:] = row
+        mujoco.mj_forward(plant.model, plant.data)
+        np.testing.assert_allclose(plant.platform_position_m() * 1e3, run.platform_position_mm[i], atol=1e-3)  # mm
+        np.testing.assert_allclose(plant.alpha_rad(), run.alpha_rad[i], atol=1e-9)
+
+
+def test_video_has_the_expected_frame_count_and_size(tmp_path, run_files, capsys):
+    import imageio.v3 as iio
+
+    log, _, _ = run_files
+    out = tmp_path / "short.mp4"
+    assert main(["replay", str(log), "--video", str(out), "--fps", "10", "--width", "64", "--height", "48"]) == 0
+    frames = iio.imread(out, index=None)
+    expected = math.ceil(log_duration_s(read_run(log)) * 10 - 1e-9)
+    assert expected == 10  # ~930 steps of 1 ms
+    assert frames.shape == (expected, 48, 64, 3)
+    assert frames.std() > 5  # not a blank picture
+    assert "10 frames" in capsys.readouterr().out
+
+
+def test_metrics_from_the_log_equal_the_run_s(run_files, capsys):
+    log, metrics, result = run_files
+    replayed = indexes_from_log(read_run(log))
+    recorded = json.loads(metrics.read_text())["indexes"]
+    assert compare_indexes(replayed, recorded) == []  # relative 1e-12
+    for index, signals in result.indexes.items():
+        for signal, value in signals.items():
+            assert replayed[index][signal] == value  # in fact bit-for-bit: the floats round-trip
+    assert main(["replay", str(log), "--metrics"]) == 0
+    out = capsys.readouterr().out
+    assert "global_tracking_norm" in out and "matches" in out
+
+
+def test_metrics_mismatch_is_reported(tmp_path, run_files, capsys):
+    log, metrics, _ = run_files
+    copy = tmp_path / log.name
+    copy.write_bytes(log.read_bytes())
+    doc = json.loads(metrics.read_text())
+    doc["indexes"]["rmse_position"]["x"] *= 1 + 1e-9
+    (tmp_path / metrics.name).write_text(json.dumps(doc))
+    assert main(["replay", str(copy), "--metrics"]) == 1
+    assert "DIFFERS" in capsys.readouterr().out
+
+
+def test_info_describes_the_run(run_files, capsys):
+    log, _, _ = run_files
+    assert main(["replay", str(log), "--info"]) == 0
+    out = capsys.readouterr().out
+    assert "status:      complete" in out
+    n = len(read_run(log))
+    assert 900 < n < 1000 and f"duration:    {n / 1000:.3f} s ({n} steps" in out
+    assert "controller:  fopid" in out and "seed:        11" in out and '"kp": 2861.0' in out
+    assert '"condition": "nominal"' in out
+    for line in ("/state", "/tf", "/scene"):
+        assert line in out
+    assert f"foxglove.FrameTransforms     {math.ceil(n / 20)} messages" in out  # 50 Hz
+
+
+def test_plot_writes_the_figures(tmp_path, run_files, capsys):
+    log, _, _ = run_files
+    assert main(["replay", str(log), "--plot", "--out", str(tmp_path)]) == 0
+    for fig in ("tracking", "spatial_error", "joint_error", "torque"):
+        assert (tmp_path / f"short_fopid_{fig}.png").stat().st_size > 1000
+
+
+def test_truncated_log_replays_what_it_holds(tmp_path, run_files, capsys):
+    log, _, _ = run_files
+    data = log.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    assert main(["replay", str(cut), "--info", "--metrics"]) == 0
+    captured = capsys.readouterr()
+    assert "incomplete" in captured.err and captured.err.count("\n") == 1
+    assert "status:      INCOMPLETE" in captured.out and "truncated at byte" in captured.out
+    steps = len(read_run(cut))
+    assert 0 < steps < len(read_run(log)) and f"({steps} steps" in captured.out
+
+
+def test_without_a_display_the_viewer_points_to_video(monkeypatch, run_files, capsys):
+    log, _, _ = run_files
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert main(["replay", str(log)]) == EXIT_INPUT
+    assert "--video" in _one_line_error(capsys)
+
+
+def test_not_an_mcap_file(tmp_path, capsys):
+    path = tmp_path / "notes.mcap"
+    path.write_text("t,alpha\n0,0\n")
+    assert main(["replay", str(path), "--info"]) == EXIT_INPUT
+    assert "not an MCAP file" in _one_line_error(capsys)
+
+
+def test_missing_file(tmp_path, capsys):
+    assert main(["replay", str(tmp_path / "nope.mcap"), "--info"]) == EXIT_INPUT
+    assert "no such file" in _one_line_error(capsys)
+
+
+def test_corrupted_log(tmp_path, run_files, capsys):
+    from mcap.reader import make_reader
+
+    log, _, _ = run_files
+    data = bytearray(log.read_bytes())
+    with open(log, "rb") as f:
+        start = make_reader(f).get_summary().chunk_indexes[0].chunk_start_offset
+    data[start + 200:start + 216] = b"\xff" * 16
+    path = tmp_path / "corrupted.mcap"
+    path.write_bytes(bytes(data))
+    assert main(["replay", str(path), "--metrics"]) == EXIT_INPUT
+    assert "corrupted" in _one_line_error(capsys)
+
+
+def test_log_without_the_step_channels(tmp_path, capsys):
+    path = tmp_path / "other.mcap"
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        writer.start()
+        name, schema = CHANNEL_SCHEMAS["/state"]
+        sid = writer.register_schema(name, "jsonschema", json.dumps(schema).encode())
+        writer.register_channel("/state", "json", sid)
+        writer.finish()
+    assert main(["replay", str(path), "--video", str(tmp_path / "x.mp4")]) == EXIT_INPUT
+    err = _one_line_error(capsys)
+    assert "missing required channels /reference, /control" in err
+
+
+@pytest.mark.parametrize("option, value", [("--width", "63"), ("--fps", "0"), ("--speed", "-1"), ("--height", "10000")])
+def test_bad_video_options(tmp_path, run_files, capsys, option, value):
+    log, _, _ = run_files
+    assert main(["replay", str(log), "--video", str(tmp_path / "x.mp4"), option, value]) == EXIT_INPUT
+    assert option in _one_line_error(capsys)
+
+
+def test_headless_video_from_the_command_line_without_mujoco_gl(tmp_path, run_files):
+    # The console script imports mujoco (through other commands) before replay can set
+    # MUJOCO_GL; rendering must still pick EGL when there is no display.
+    import os
+    import subprocess
+    import sys
+
+    log, _, _ = run_files
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY", "PYOPENGL_PLATFORM")}
+    out = tmp_path / "cli.mp4"
+    proc = subprocess.run([sys.executable, "-m", "deltasim.cli", "replay", str(log), "--video", str(out), "--fps", "5",
+                           "--width", "32", "--height", "32", "--speed", "4"], capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert "2 frames" in proc.stdout  # ceil(~0.93 s * 5 fps / 4)
