@@ -477,6 +477,10 @@ def identify(
     """
     if method not in METHODS:
         raise ConfigError(f"unknown identification method {method!r}; valid: {', '.join(METHODS)}")
+    if method == "rls" and not (0.0 < forgetting <= 1.0):  # checked before the (slow) log read
+        raise ConfigError(f"forgetting factor must be in (0, 1], got {forgetting!r}")
+    if method == "rls" and not (initial_covariance > 0 and math.isfinite(initial_covariance)):
+        raise ConfigError(f"initial covariance must be a positive number, got {initial_covariance!r}")
     dyn = make_model(model, geometry, friction)
     p = len(dyn.parameter_names)
     data = log if isinstance(log, IdentificationData) else load_identification_data(log, filter, p)
