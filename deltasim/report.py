@@ -40,6 +40,7 @@ __all__ = [
     "verdicts",
     "render_tables",
     "render_summary",
+    "render_headline",
     "render_failures",
     "render_figures",
     "build_report",
@@ -255,6 +256,54 @@ def render_summary(results: Results, paper: Paper) -> str:
     return _md_table(header, rows, "llllc")
 
 
+HEADLINE_GROUPS = (
+    ("RMSE position", ("rmse_position",)),
+    ("RMSE joint", ("rmse_joint",)),
+    ("RMS torque", ("rms_torque",)),
+    ("tracking norms", ("tracking_norm", "global_tracking_norm")),
+)
+
+
+def _mean_ratio(results: Results, paper: Paper, condition: str, index: str) -> tuple[float | None, float | None]:
+    """Mean FOPID/IOPID ratio of an index over trajectories and signals, ours and the paper's (same entries)."""
+    ours, theirs = [], []
+    for t in _trajectories(results, condition):
+        for signal in INDEXES[index]:
+            f = results.get((condition, t, "fopid", index, signal))
+            i = results.get((condition, t, "iopid", index, signal))
+            p = paper.get((condition, t, index, signal))
+            if f is not None and i:
+                ours.append(f / i)
+            if p is not None and p[1]:
+                theirs.append(p[0] / p[1])
+    mean = lambda xs: sum(xs) / len(xs) if xs else None  # noqa: E731
+    return mean(ours), mean(theirs)
+
+
+def render_headline(results: Results, paper: Paper) -> str:
+    """One row per condition: does FOPID have the lower value (here / paper), and the mean FOPID/IOPID ratio of the joint error and global norm."""
+    by_key = {(v.condition, v.index): v for v in verdicts(results, paper)}
+    header = ["Condition"] + [f"{label}: FOPID lower? here / paper" for label, _ in HEADLINE_GROUPS] + [
+        "FOPID/IOPID joint RMSE, here / paper", "FOPID/IOPID N_total, here / paper"]
+    rows = []
+    for condition in _conditions(results):
+        row = [condition]
+        for _, indexes in HEADLINE_GROUPS:
+            here = Tally()
+            there = Tally()
+            for index in indexes:
+                v = by_key.get((condition, index))
+                if v is not None:
+                    here = Tally(here.lower + v.here.lower, here.tie + v.here.tie, here.higher + v.here.higher)
+                    there = Tally(there.lower + v.paper.lower, there.tie + v.paper.tie, there.higher + v.paper.higher)
+            row.append(f"{here.word} / {there.word}")
+        for index in ("rmse_joint", "global_tracking_norm"):
+            ours, theirs = _mean_ratio(results, paper, condition, index)
+            row.append(f"{_fmt_ratio(ours)} / {_fmt_ratio(theirs)}")
+        rows.append(row)
+    return _md_table(header, rows, "l" + "c" * (len(header) - 1))
+
+
 def render_failures(manifest: Mapping) -> str:
     """The runs that did not complete, with the reason; "none" when all completed."""
     failed = [r for r in manifest.get("runs", []) if r.get("status") != "ok"]
@@ -365,7 +414,10 @@ def plot_condition(job: FigureJob) -> list[Path]:
     def save(fig, kind):
         number = _PAPER_FIGURES.get((job.condition, kind))
         fig.suptitle(f"{FIGURE_TITLES[kind]}, {label}" + (f" (cf. Fig. {number})" if number else ""))
-        fig.tight_layout()
+        if kind != "tracking":  # fixed margins: tight_layout costs as much as drawing the curves
+            fig.subplots_adjust(left=0.07, right=0.98, bottom=0.08, top=0.90, wspace=0.22, hspace=0.12)
+        else:
+            fig.subplots_adjust(left=0.0, right=0.97, bottom=0.02, top=0.86, wspace=0.05)
         path = figure_dir / f"{job.condition}_{kind}.png"
         fig.savefig(path, dpi=90)
         plt.close(fig)
@@ -398,14 +450,14 @@ def plot_condition(job: FigureJob) -> list[Path]:
     def grid(kind, ylabel, values):
         fig, axes = plt.subplots(3, ncol, sharex="col", figsize=(4.6 * ncol, 6.2), squeeze=False)
         for c, t in enumerate(trajectories):
-            for ctrl in CONTROLLERS:
+            for ctrl in reversed(CONTROLLERS):  # FOPID drawn last, on top
                 run = runs.get((t, ctrl))
                 if run is None:
                     continue
                 k = _stride(run)
                 y = values(run)[::k]
                 for i in range(3):
-                    axes[i][c].plot(run.time_s[::k], y[:, i], _COLORS[ctrl], lw=0.6, label=_CONTROLLER_LABELS[ctrl])
+                    axes[i][c].plot(run.time_s[::k], y[:, i], _COLORS[ctrl], lw=0.6, alpha=0.85, label=_CONTROLLER_LABELS[ctrl])
             axes[0][c].set_title(t)
             axes[-1][c].set_xlabel("t [s]")
             for i in range(3):
