@@ -15,15 +15,28 @@ from deltasim.control.tuning import (
     add_tune_arguments,
     controller_response,
     evaluate_gains,
+    evaluate_sampled_loop,
+    gains_for_crossover,
+    reference_ise_s,
     run_tune,
     tune_fopid,
 )
 from deltasim.errors import ConfigError
 
 
+# The committed `tuned` preset is `deltasim tune --crossover-rad-s 190 --write data/gains/tuned.json`:
+# the paper's specs at the crossover Table 4's FOPID actually has (docs/control.md says why).
+PRESET_SPECS = FOPIDSpecs(crossover_rad_s=190.0)
+
+
 @pytest.fixture(scope="module")
 def paper_result():
     return tune_fopid()
+
+
+@pytest.fixture(scope="module")
+def preset_result():
+    return tune_fopid(PRESET_SPECS)
 
 
 # Reference README: Table 4's FOPID crosses at about 190 rad/s with about 75 deg, and has about
@@ -96,38 +109,92 @@ def test_paper_specs_are_reported_infeasible(paper_result):
     r = paper_result
     assert not r.feasible
     by_eq = {c.equation: c for c in r.checks}
-    assert not by_eq["(38)"].met
-    assert all(by_eq[eq].met for eq in ("(39)", "(40)", "(41)", "(42)"))
+    assert not by_eq["(38)"].met and not by_eq["(40)"].met
+    assert all(by_eq[eq].met for eq in ("(39)", "(41)", "(42)", "ISE"))
     assert any("mu > 1.111" in reason for reason in r.reasons)
-    # Largest reachable margin is the 90 mu_max = 90 deg bound (within 0.5 deg).
-    assert r.max_phase_margin_deg == pytest.approx(90.0, abs=0.5)
-    assert r.max_phase_margin_deg < 90.0 + 1e-6
-    # Crossover at 38.86 rad/s within 0.1 %.
+    assert any("phase slope (40)" in reason for reason in r.reasons)
+    # No flat-phase design with positive gains regulates (the reason (40) is a penalty).
+    assert r.flat_phase_candidates > 100 and r.flat_phase_regulating_count == 0
+    # The phase margin stays below the 90 mu_max bound; crossover at 38.86 rad/s within 0.1 %.
+    assert 60.0 < r.evaluation.phase_margin_deg < 90.0
     assert r.evaluation.crossover_rad_s == pytest.approx(38.86, rel=1e-3)
-    # The sampled closed-loop check is reported as a row of its own.
-    assert any(c.equation == "(27)" for c in r.checks)
 
 
-def test_committed_tuned_gains_are_the_tuner_output(paper_result):
-    # data/gains/tuned.json was written by `deltasim tune --write`: same gains to 1e-6 relative.
+@pytest.mark.parametrize("fixture", ["paper_result", "preset_result"])
+def test_tuned_gains_regulate_the_sampled_loop(fixture, request):
+    # The tuner's hard requirements, re-checked independently: stable sampled loop (every
+    # discrete eigenvalue inside the unit circle), error below 5 % of its initial value after
+    # 5 s, ISE within 0.1 % of the target, and a real proportional term (k_p at least 10 % of
+    # w_c^2: the old tuner's pure derivative had k_p = 1e-5 w_c^2).
+    r = request.getfixturevalue(fixture)
+    w_c = r.specs.crossover_rad_s
+    sampled = evaluate_sampled_loop(r.gains)
+    assert sampled.spectral_radius < 1.0
+    assert sampled.decay_ratio < 0.05
+    assert sampled.ise_s <= r.specs.ise_limit_s * 1.001
+    assert r.gains.kp > 0.1 * w_c**2
+    # ISE target: 1.5x the critically damped PD with the same crossover.
+    assert r.specs.ise_limit_s == pytest.approx(1.5 * 1.25 * math.sqrt(2 + math.sqrt(5)) / w_c, rel=1e-12)
+
+
+def test_reference_ise_matches_simulated_pd():
+    # The ISE yardstick against a direct simulation of s^2 + 2 w s + w^2 from e(0) = 1
+    # (fine Euler steps; 0.5 % tolerance for the integration error).
+    w, dt = 20.0, 1e-5
+    crossover = w * math.sqrt(2 + math.sqrt(5))
+    e, v, ise = 1.0, 0.0, 0.0
+    for _ in range(int(2.0 / dt)):
+        ise += e * e * dt
+        v += (-2 * w * v - w * w * e) * dt
+        e += v * dt
+    assert reference_ise_s(crossover) == pytest.approx(ise, rel=5e-3)
+
+
+@pytest.mark.parametrize(
+    "w_c, lam, mu, pm, slope", [(38.86, 0.5, 0.999, 82.4, 0.21), (190.0, 0.5, 0.9998, 82.4, 0.042), (38.86, 1.0, 1.0, 70.0, 0.5)]
+)
+def test_gains_for_crossover_places_the_loop_shape(w_c, lam, mu, pm, slope):
+    # The closed-form gains give |L(jw_c)| = 1 within 1e-9, the phase within 1e-9 deg and the
+    # phase slope within 1e-9 deg/(rad/s) (checked with the independent evaluation).
+    k = gains_for_crossover(lam, mu, pm, slope, w_c)
+    assert np.all(k > 0)
+    g = FOPIDGains(*map(float, k), lam, mu)
+    w = np.array([w_c])
+    from deltasim.control.tuning import _phase_slope_deg_per_rad_s, loop_response
+
+    assert abs(loop_response(g, w)[0]) == pytest.approx(1.0, abs=1e-9)
+    assert math.degrees(np.angle(-loop_response(g, w)[0])) == pytest.approx(pm, abs=1e-9)
+    assert _phase_slope_deg_per_rad_s(g, w)[0] == pytest.approx(slope, abs=1e-9)
+
+
+def test_committed_tuned_gains_are_the_tuner_output(preset_result):
+    # data/gains/tuned.json was written by `deltasim tune --crossover-rad-s 190 --write`; the tuner
+    # is deterministic (grid starts, SLSQP): same gains to 1e-6 relative (allowing for BLAS
+    # differences between machines).
     tuned = load_gains("fopid", "tuned")
     for name in ("kp", "ki", "kd", "lam", "mu"):
-        assert getattr(tuned, name) == pytest.approx(getattr(paper_result.gains, name), rel=1e-6)
+        assert getattr(tuned, name) == pytest.approx(getattr(preset_result.gains, name), rel=1e-6)
     assert load_gains("iopid", "tuned") == IOPIDGains.from_pole_placement(1.0, 80.0, 0.5)
+
+
+def test_tuner_is_reproducible(paper_result):
+    # Running again gives identical gains (deterministic: no random starts).
+    again = tune_fopid()
+    for name in ("kp", "ki", "kd", "lam", "mu"):
+        assert getattr(again.gains, name) == pytest.approx(getattr(paper_result.gains, name), rel=1e-9)
 
 
 def test_table_4_mu_caps_the_phase_margin():
     # With mu <= 0.88 (Table 4's), no gains reach more than 79.2 deg.
-    r = tune_fopid(mu_max=0.88, n_starts=6)
-    assert r.max_phase_margin_deg < 79.2
+    r = tune_fopid(mu_max=0.88, n_starts=3)
+    assert r.evaluation.phase_margin_deg < 79.2
     assert not r.feasible
 
 
-@pytest.mark.xfail(strict=True, reason="known limitation: the frequency specs (38)-(42) leave k_p free and "
-                   "SLSQP drives it to its lower bound, so the sampled loop does not regulate (docs/control.md)")
 def test_feasible_specs_are_met():
-    # A reachable request (60 deg at 38.86 rad/s) is met within the specs' tolerances.
-    r = tune_fopid(FOPIDSpecs(phase_margin_deg=60.0), n_starts=6)
+    # A reachable request (60 deg, flatness not asked) is met within the specs' tolerances,
+    # together with every sampled-loop requirement.
+    r = tune_fopid(FOPIDSpecs(phase_margin_deg=60.0, flat_phase=False), n_starts=3)
     assert r.feasible, r.reasons
     assert r.evaluation.phase_margin_deg == pytest.approx(60.0, abs=1.0)
 

@@ -35,11 +35,13 @@ from __future__ import annotations
 
 import argparse
 import math
+import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Optional, Sequence, Union
 
 import numpy as np
-from scipy import optimize
+from scipy import linalg, optimize
 
 from deltasim.control.gains import (
     FOPIDGains,
@@ -62,6 +64,12 @@ __all__ = [
     "loop_response",
     "evaluate_gains",
     "check_specs",
+    "SampledLoopEvaluation",
+    "evaluate_sampled_loop",
+    "sampled_closed_loop",
+    "sampled_loop_decay",
+    "gains_for_crossover",
+    "reference_ise_s",
     "tune_fopid",
     "add_tune_arguments",
     "run_tune",
@@ -139,6 +147,8 @@ class FOPIDSpecs:
     crossover_rel_tol: float = 0.01
     phase_slope_tol_deg_per_rad_s: float = 0.01
     magnitude_tol_db: float = 0.05
+    ise_max_s: Optional[float] = None
+    ise_rel_tol: float = 1e-3
 
     def __post_init__(self) -> None:
         if not 0.0 < self.phase_margin_deg < 180.0:
@@ -150,6 +160,13 @@ class FOPIDSpecs:
                 f"need omega_s < omega_c < omega_t, got {self.omega_s_rad_s:g} < "
                 f"{self.crossover_rad_s:g} < {self.omega_t_rad_s:g} rad/s"
             )
+        if self.ise_max_s is not None and not self.ise_max_s > 0.0:
+            raise ConfigError(f"ISE target must be positive, got {self.ise_max_s} s")
+
+    @property
+    def ise_limit_s(self) -> float:
+        """ISE target of the sampled loop: ``ise_max_s`` or 1.5 × :func:`reference_ise_s` (ω_c)."""
+        return self.ise_max_s if self.ise_max_s is not None else 1.5 * reference_ise_s(self.crossover_rad_s)
 
     @property
     def omega_t_rad_s(self) -> float:
@@ -277,33 +294,137 @@ def evaluate_gains(
     )
 
 
-def sampled_loop_decay(gains: Gains, dt_s: float = 0.001, duration_s: float = 5.0, error0_rad: float = 1e-3) -> float:
-    """max |q̃| over the last second / q̃(0) for the discrete controller on the sampled q̈ = a.
+def reference_ise_s(crossover_rad_s: float) -> float:
+    """ISE of a unit initial error under the critically damped PD loop with gain crossover ω_c.
 
-    A time-domain check of closed-loop stability that the frequency-domain margins cannot
-    give when the phase of C winds (λ + μ > 2): < 1 means the error decays, > 1 that it does
-    not. Uses the controller exactly as the simulation runs it (default options).
+    The yardstick of the ISE target: s² + 2ω_n s + ω_n² (ζ = 1, the paper's time-domain spec of
+    Section 4.1) crosses 0 dB at ω_c = ω_n √(2 + √5), and its error e(t) = (1 + ω_n t) e^(-ω_n t)
+    has ∫e² dt = 1.25 / ω_n (0.0662 s at ω_c = 38.86 rad/s).
+    """
+    return 1.25 * math.sqrt(2.0 + math.sqrt(5.0)) / float(crossover_rad_s)
+
+
+def gains_for_crossover(
+    lam: float, mu: float, phase_margin_deg: float, phase_slope_deg_per_rad_s: float, crossover_rad_s: float
+) -> Optional[np.ndarray]:
+    """(k_p, k_i, k_d) giving C/s² a crossover, phase margin and phase slope at ω_c (eq. 38-40).
+
+    C(jω) is linear in the gains, so |L(jω_c)| = 1 with ∠L(jω_c) = pm - 180° (two real equations)
+    and d∠L/dω = Im(C'/C) = slope (one more) fix them for given orders (λ, μ), as in Monje et
+    al. (2008). Returns ``None`` when the system is singular (the gains may come out negative:
+    callers check).
+    """
+    w = float(crossover_rad_s)
+    phi = math.radians(phase_margin_deg)
+    a = w ** (-lam) * np.exp(-0.5j * math.pi * lam)
+    b = w**mu * np.exp(0.5j * math.pi * mu)
+    r = np.exp(-1j * phi)
+    m = np.array(
+        [[1.0, a.real, b.real], [0.0, a.imag, b.imag], [0.0, -lam * (a * r).imag / w, mu * (b * r).imag / w]]
+    )
+    rhs = np.array([w * w * math.cos(phi), w * w * math.sin(phi), math.radians(phase_slope_deg_per_rad_s) * w * w])
+    try:
+        return np.linalg.solve(m, rhs)
+    except np.linalg.LinAlgError:
+        return None
+
+
+def sampled_closed_loop(gains: Gains, dt_s: float = 0.001) -> tuple[np.ndarray, int]:
+    """State matrix of the discrete controller on the zero-order-hold double integrator.
+
+    The controller is exactly the one the simulation runs (``make_controller`` with default
+    options, e.g. the FOPID's Oustaloup realisation with D^(μ-1) on the rate error); the plant is
+    q̈ = a held over each period: q⁺ = q + dt v + dt²/2 a, v⁺ = v + dt a, a = -C(q̃, q̃̇). State
+    (controller states, q̃, q̃̇); returns the matrix and the index of q̃.
     """
     from deltasim.control.gains import make_controller
 
     name = "fopid" if isinstance(gains, FOPIDGains) else "iopid"
-    ctl = make_controller(name, gains, dt_s=dt_s)
-    q = np.full(1, error0_rad)
-    v = np.zeros(1)
-    zero = np.zeros(1)
-    ctl_bank = ctl._bank.__class__(ctl.system, 1)
+    system = make_controller(name, gains, dt_s=dt_s, n_joints=1).system
+    n = system.n_states
+    h = 0.5 * dt_s * dt_s
+    c = system.c[0]
+    dq, dv = system.d[0]
+    a = np.zeros((n + 2, n + 2))
+    a[:n, :n] = system.a
+    a[:n, n] = system.b[:, 0]
+    a[:n, n + 1] = system.b[:, 1]
+    a[n, :n] = -h * c
+    a[n, n] = 1.0 - h * dq
+    a[n, n + 1] = dt_s - h * dv
+    a[n + 1, :n] = -dt_s * c
+    a[n + 1, n] = -dt_s * dq
+    a[n + 1, n + 1] = 1.0 - dt_s * dv
+    return a, n
+
+
+@dataclass(frozen=True)
+class SampledLoopEvaluation:
+    """Time-domain figures of the sampled loop (controller at dt on the ZOH double integrator).
+
+    Attributes
+    ----------
+    spectral_radius : float
+        max |z| of the closed-loop eigenvalues; < 1 is stable. The Oustaloup filters' slowest
+        pole/zero pairs (near 1e-4 rad/s) leave near-cancelled modes just inside the unit circle
+        (1 - max|z| ~ 1e-7), so this says stable or not, not how robustly.
+    ise_s : float
+        Σ q̃[k]² dt over infinite time after a unit initial error (q̃(0) = 1, q̃̇(0) = 0), from the
+        discrete Lyapunov equation; ``inf`` if unstable.
+    decay_ratio : float
+        :func:`sampled_loop_decay`: max |q̃| over 4-5 s / q̃(0).
+    """
+
+    spectral_radius: float
+    ise_s: float
+    decay_ratio: float
+
+
+def _ise_and_radius(gains: Gains, dt_s: float) -> tuple[float, float]:
+    a, iq = sampled_closed_loop(gains, dt_s)
+    radius = float(np.abs(np.linalg.eigvals(a)).max())
+    if not radius < 1.0:
+        return math.inf, radius
+    q = np.zeros_like(a)
+    q[iq, iq] = 1.0
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        # Near-cancelled Oustaloup modes make the Lyapunov solver warn about close eigenvalues.
+        warnings.simplefilter("ignore", RuntimeWarning)
+        try:
+            p = linalg.solve_discrete_lyapunov(a.T, q)
+        except (linalg.LinAlgError, ValueError):
+            return math.inf, radius
+    ise = float(dt_s * p[iq, iq])
+    return (ise if math.isfinite(ise) and ise > 0.0 else math.inf), radius
+
+
+def evaluate_sampled_loop(gains: Gains, dt_s: float = 0.001) -> SampledLoopEvaluation:
+    """Stability, ISE and error decay of the gains' sampled closed loop (see the attributes)."""
+    ise, radius = _ise_and_radius(gains, dt_s)
+    return SampledLoopEvaluation(radius, ise, sampled_loop_decay(gains, dt_s))
+
+
+def sampled_loop_decay(gains: Gains, dt_s: float = 0.001, duration_s: float = 5.0, error0_rad: float = 1e-3) -> float:
+    """max |q̃| over the last second / q̃(0) for the discrete controller on the sampled q̈ = a.
+
+    A time-domain check of closed-loop regulation that the frequency-domain margins cannot give
+    (when the phase of C winds, λ + μ > 2, or when k_p is so small that the loop is a pure
+    derivative): < 1 means the error decays. Simulates :func:`sampled_closed_loop` from
+    q̃(0) = ``error0_rad``.
+    """
+    a, iq = sampled_closed_loop(gains, dt_s)
+    x = np.zeros(a.shape[0])
+    x[iq] = error0_rad
     n = int(round(duration_s / dt_s))
     tail = int(round(1.0 / dt_s))
     worst = 0.0
     with np.errstate(all="ignore"):
         for k in range(n):
-            a = -ctl_bank.step(q, v)[0]
-            v = v + a * dt_s
-            q = q + v * dt_s
-            if not np.isfinite(q[0]) or abs(q[0]) > 1e3 * error0_rad:
+            x = a @ x
+            if not np.isfinite(x[iq]) or abs(x[iq]) > 1e3 * error0_rad:
                 return math.inf
-            if k >= n - tail:
-                worst = max(worst, abs(q[0]))
+            if k >= n - tail - 1:
+                worst = max(worst, abs(x[iq]))
     return worst / error0_rad
 
 
@@ -319,8 +440,11 @@ class SpecCheck:
     met: bool
 
 
-def check_specs(evaluation: LoopEvaluation, specs: FOPIDSpecs) -> tuple[SpecCheck, ...]:
-    """Compare an evaluation with the specifications (38)-(42), using the specs' tolerances."""
+def check_specs(
+    evaluation: LoopEvaluation, specs: FOPIDSpecs, sampled: Optional[SampledLoopEvaluation] = None
+) -> tuple[SpecCheck, ...]:
+    """Compare an evaluation with the specifications (38)-(42) (and, given ``sampled``, the
+    sampled loop's ISE target, stability and decay), using the specs' tolerances."""
     e = evaluation
     checks = [
         SpecCheck(
@@ -351,6 +475,21 @@ def check_specs(evaluation: LoopEvaluation, specs: FOPIDSpecs) -> tuple[SpecChec
             e.sensitivity_below_db <= specs.sensitivity_max_db + specs.magnitude_tol_db,
         ),
     ]
+    if sampled is not None:
+        checks += [
+            SpecCheck(
+                "ISE, unit initial error, sampled loop", "ISE", f"<= {specs.ise_limit_s:.4g}", sampled.ise_s, "s",
+                sampled.ise_s <= specs.ise_limit_s * (1.0 + specs.ise_rel_tol),
+            ),
+            SpecCheck(
+                "sampled closed loop: 1 - max |eigenvalue|", "(27)", "> 0", 1.0 - sampled.spectral_radius, "-",
+                sampled.spectral_radius < 1.0,
+            ),
+            SpecCheck(
+                "sampled closed loop: max|e| in 4-5 s / e(0)", "(27)", "< 0.05", sampled.decay_ratio, "-",
+                sampled.decay_ratio < 0.05,
+            ),
+        ]
     return tuple(checks)
 
 
@@ -363,18 +502,18 @@ class TuningResult:
     gains : FOPIDGains
     specs : FOPIDSpecs
     checks : tuple of SpecCheck
-        Requested vs achieved for every spec (achieved values from :func:`evaluate_gains`).
+        Requested vs achieved for every spec (achieved values from :func:`evaluate_gains` and
+        :func:`evaluate_sampled_loop`).
     evaluation : LoopEvaluation
+    sampled : SampledLoopEvaluation
     feasible : bool
         True if every spec is met.
     reasons : tuple of str
-        For every unmet spec, why (an analytic bound where one exists).
+        For every unmet spec, why (an analytic bound or the tuner's own search where one exists).
     mu_max : float
         Upper bound on μ used.
     max_phase_margin_deg : float
-        Largest phase margin at ω_c found compatible with (39)-(42) (stage 1).
-    phase_margin_target_deg : float
-        Phase margin the returned gains were tuned for (the request, or the relaxed value).
+        Largest phase margin found compatible with (39), (41), (42) and the ISE target.
     optimizer_message : str
     """
 
@@ -382,16 +521,14 @@ class TuningResult:
     specs: FOPIDSpecs
     checks: tuple[SpecCheck, ...]
     evaluation: LoopEvaluation
+    sampled: SampledLoopEvaluation
     feasible: bool
     reasons: tuple[str, ...]
     mu_max: float
     max_phase_margin_deg: float
-    phase_margin_target_deg: float
     optimizer_message: str = field(default="")
-
-
-def _unpack(x: np.ndarray) -> FOPIDGains:
-    return FOPIDGains(kp=10.0 ** x[0], ki=10.0 ** x[1], kd=10.0 ** x[2], lam=float(x[3]), mu=float(x[4]))
+    flat_phase_regulating_count: int = 0
+    flat_phase_candidates: int = 0
 
 
 def tune_fopid(
@@ -399,58 +536,45 @@ def tune_fopid(
     mu_max: float = 1.0,
     lam_bounds: tuple[float, float] = (0.5, 1.5),
     mu_min: float = 0.1,
-    gain_bounds: tuple[float, float] = (1e-2, 1e7),
-    relax_phase_margin_deg: float = 10.0,
-    n_starts: int = 16,
+    gain_floor: float = 1e-3,
+    slope_weight_deg_per_rad_s: float = 0.1,
+    n_starts: int = 6,
+    grid_points: int = 7,
+    maxiter: int = 100,
+    dt_s: float = 0.001,
     seed: int = 0,
-    maxiter: int = 300,
-    feasibility_tol: float = 1e-4,
 ) -> TuningResult:
-    """FOPID gains for C(s)/s² by constrained optimisation of eq. (38)-(42) (the paper's Fig. 8).
+    """FOPID gains for C(s)/s² by constrained optimisation of eq. (38)-(42) and the ISE (Fig. 8).
 
-    The constraints are |L(jω_c)| = 1 (39), d∠L/dω(ω_c) = 0 (40), |T| ≤ M_t on a grid over
-    [ω_t, 1000 ω_t] (41), |S| ≤ M_s on a grid over [ω_s/1000, ω_s] (42), a single gain
-    crossover (|L| > 1 on [ω_s, ω_c) and < 1 on (ω_c, ω_t]). SLSQP (in place of Matlab's
-    fmincon) works on (log10 k_p, log10 k_i, log10 k_d, λ, μ) from Table 4's gains and
-    ``n_starts - 1`` seeded random starts, in two stages:
+    Variables are the orders and the loop's shape at ω_c, x = (λ, μ, pm, d∠L/dω(ω_c)); the
+    gains follow from :func:`gains_for_crossover`, so (39) holds exactly. SLSQP (in place of
+    Matlab's fmincon) then minimises the paper's cost (pm - pm_req)² (eq. 38), with the phase
+    slope (40) as a penalty (slope / ``slope_weight``)², subject to
 
-    1. As in the paper, minimise (∠L(jω_c) + 180° - pm)² (eq. 38) subject to the constraints.
-       This gives the largest phase margin pm_max ≤ pm that the other specs allow.
-    2. Fix the phase margin at pm if stage 1 reached it, else at pm_max -
-       ``relax_phase_margin_deg`` (the compromise: at pm_max itself the optimum degenerates to a
-       pure derivative, k_p → 0, with no stiffness), and among the gains meeting all
-       constraints pick the one with the strongest disturbance rejection, i.e. minimise
-       |S(jω_s)|. This pins down the two degrees of freedom the five specs leave free.
+    * k_p, k_i, k_d ≥ ``gain_floor`` times their scale at ω_c (ω_c², ω_c^(2+λ), ω_c^(2-μ)),
+    * |T| ≤ M_t on [ω_t, 1000 ω_t] (41) and |S| ≤ M_s on [ω_s/1000, ω_s] (42),
+    * a single gain crossover (|L| > 1 on [ω_s, ω_c), < 1 on (ω_c, ω_t]),
+    * the paper's ISE target: the sampled loop (the discrete controller at ``dt_s`` on the ZOH
+      double integrator, :func:`sampled_closed_loop`) is stable and its ISE after a unit initial
+      error is at most ``specs.ise_limit_s``.
 
-    Parameters
-    ----------
-    specs : FOPIDSpecs
-    mu_max : float
-        Upper bound on the derivative order μ. The default 1 keeps a (fractional) derivative of
-        order at most one, as in the paper; pm ≥ 90 μ_max is then infeasible (module docstring).
-    lam_bounds : (float, float)
-        Bounds on the integral order λ.
-    mu_min : float
-        Lower bound on μ.
-    gain_bounds : (float, float)
-        Bounds on k_p, k_i, k_d.
-    relax_phase_margin_deg : float
-        How far below the largest reachable phase margin the compromise sits when pm is
-        infeasible.
-    n_starts : int
-        Number of SLSQP starts per stage.
-    seed : int
-        Seed of the random starts.
-    maxiter : int
-        SLSQP iteration limit per start.
-    feasibility_tol : float
-        Largest summed constraint violation (dB, scaled slope) accepted as feasible.
+    Why (40) is a penalty and not a constraint: on a grid over (λ, μ, pm) no flat-phase gain set
+    with positive gains gives a stable sampled loop (the flat phase needs an integral term that
+    dominates below ω_c, whose phase winds past -180°); the count is returned in the result and
+    reported. SLSQP starts from the ``n_starts`` best points of a deterministic grid
+    (``grid_points`` values per variable), so the result is reproducible (``seed`` is kept for
+    interface compatibility; nothing is random).
 
     Returns
     -------
     TuningResult
         Never raises for infeasible specs: the best compromise is returned with ``feasible``
         False and ``reasons`` saying which spec fails and why.
+
+    Raises
+    ------
+    ConfigError
+        Bad bounds. TuningError: no grid point meets the hard constraints.
     """
     if not (0.0 < mu_min < mu_max < 2.0):
         raise ConfigError(f"need 0 < mu_min < mu_max < 2, got mu_min={mu_min}, mu_max={mu_max}")
@@ -462,120 +586,128 @@ def tune_fopid(
     grid_s = np.logspace(math.log10(w_s) - 3.0, math.log10(w_s), 60)
     grid_below = np.logspace(math.log10(w_s), math.log10(0.98 * w_c), 40)
     grid_above = np.logspace(math.log10(1.02 * w_c), math.log10(w_t), 40)
-    wc = np.array([w_c])
-    ws = np.array([w_s])
-    slope_scale = 1.0 / max(specs.phase_slope_tol_deg_per_rad_s, 1e-9)
+    ise_limit = specs.ise_limit_s
+    pm_hi = min(179.0, 90.0 * mu_max + 10.0)
+    bounds = [lam_bounds, (mu_min, mu_max), (5.0 / 100.0, pm_hi / 100.0), (-5.0, 5.0)]
+    cache: dict[tuple, tuple] = {}
 
-    def phase_margin(x: np.ndarray) -> float:
-        return 180.0 + float(_phase_deg(_unpack(x), wc)[0])
-
-    def equalities(x: np.ndarray) -> np.ndarray:
-        g = _unpack(x)
-        out = [_db(loop_response(g, wc))[0]]
-        if specs.flat_phase:
-            out.append(_phase_slope_deg_per_rad_s(g, wc)[0] * slope_scale * 0.01)
-        return np.array(out)
-
-    def inequalities(x: np.ndarray) -> np.ndarray:
-        g = _unpack(x)
-        lt = loop_response(g, grid_t)
-        ls = loop_response(g, grid_s)
-        return np.concatenate(
-            [
-                specs.complementary_max_db - _db(lt / (1.0 + lt)),
-                specs.sensitivity_max_db - _db(1.0 / (1.0 + ls)),
-                _db(loop_response(g, grid_below)),
-                -_db(loop_response(g, grid_above)),
-            ]
-        )
-
-    def violation(x: np.ndarray, extra=None) -> float:
-        v = float(np.abs(equalities(x)).sum() + np.clip(-inequalities(x), 0.0, None).sum())
-        return v + (abs(extra(x)) if extra is not None else 0.0)
-
-    lo, hi = math.log10(gain_bounds[0]), math.log10(gain_bounds[1])
-    bounds = [(lo, hi)] * 3 + [lam_bounds, (mu_min, mu_max)]
-    lower = np.array([b[0] for b in bounds])
-    upper = np.array([b[1] for b in bounds])
-    rng = np.random.default_rng(seed)
-    starts = [np.array([math.log10(2861.0), math.log10(10500.0), math.log10(350.0), 1.1, min(0.88, mu_max)])]
-    for _ in range(max(n_starts - 1, 0)):
-        mu0 = rng.uniform(mu_min, mu_max)
-        lam0 = rng.uniform(*lam_bounds)
-        # Scale each random start so that every term of C(jω_c)/(jω_c)² is of order one.
-        starts.append(
-            np.array(
+    def decode(x: np.ndarray):
+        key = tuple(np.round(np.asarray(x, dtype=float), 12))
+        if key in cache:
+            return cache[key]
+        lam, mu, pm, slope = float(x[0]), float(x[1]), 100.0 * float(x[2]), float(x[3])
+        k = gains_for_crossover(lam, mu, pm, slope, w_c)
+        if k is None:
+            k = np.full(3, -1.0)
+        scale = np.array([w_c**2, w_c ** (2.0 + lam), w_c ** (2.0 - mu)])
+        positivity = k / scale - gain_floor
+        if np.all(positivity >= 0.0):
+            gains = FOPIDGains(float(k[0]), float(k[1]), float(k[2]), lam, mu)
+            lt, ls = loop_response(gains, grid_t), loop_response(gains, grid_s)
+            frequency = np.concatenate(
                 [
-                    math.log10(w_c**2) + rng.uniform(-1.0, 0.5),
-                    math.log10(w_c ** (2.0 + lam0)) + rng.uniform(-2.0, 0.0),
-                    math.log10(w_c ** (2.0 - mu0)) + rng.uniform(-0.5, 0.5),
-                    lam0,
-                    mu0,
+                    specs.complementary_max_db - _db(lt / (1.0 + lt)),
+                    specs.sensitivity_max_db - _db(1.0 / (1.0 + ls)),
+                    _db(loop_response(gains, grid_below)),
+                    -_db(loop_response(gains, grid_above)),
                 ]
             )
-        )
+            ise = _ise_and_radius(gains, dt_s)[0] if frequency.min() > -1.0 else math.inf
+        else:
+            gains, frequency, ise = None, np.full(grid_t.size + grid_s.size + 80, -100.0), math.inf
+        ise_margin = 1.0 - ise / ise_limit if math.isfinite(ise) else -10.0
+        out = (gains, np.concatenate([positivity * 10.0, frequency, [ise_margin * 10.0]]), ise)
+        cache[key] = out
+        return out
 
-    def solve(objective, extra_equality=None):
-        constraints = [{"type": "eq", "fun": equalities}, {"type": "ineq", "fun": inequalities}]
-        if extra_equality is not None:
-            constraints.append({"type": "eq", "fun": extra_equality})
-        best = None
-        for x0 in starts:
-            with np.errstate(all="ignore"):
-                res = optimize.minimize(
-                    objective, np.clip(x0, lower, upper), method="SLSQP", bounds=bounds,
-                    constraints=constraints, options={"maxiter": maxiter, "ftol": 1e-10},
-                )
-            if not np.all(np.isfinite(res.x)):
-                continue
-            v = violation(res.x, extra_equality)
-            decays = extra_equality is None or sampled_loop_decay(_unpack(res.x)) < 0.05
-            key = (not decays, v > feasibility_tol, v if v > feasibility_tol else 0.0, float(objective(res.x)))
-            if best is None or key < best[0]:
-                best = (key, res)
-        return None if best is None else best[1]
+    slope_weight = slope_weight_deg_per_rad_s if specs.flat_phase else math.inf
 
-    stage1 = solve(lambda x: ((phase_margin(x) - specs.phase_margin_deg) / 10.0) ** 2)
-    if stage1 is None:
-        raise TuningError("SLSQP produced no finite FOPID gains from any start")
-    pm_max = phase_margin(stage1.x)
-    reached = abs(pm_max - specs.phase_margin_deg) <= specs.phase_margin_tol_deg
-    pm_target = specs.phase_margin_deg if reached else pm_max - relax_phase_margin_deg
-    stage2 = None
-    if violation(stage1.x) <= feasibility_tol:
-        stage2 = solve(
-            lambda x: float(_db(1.0 / (1.0 + loop_response(_unpack(x), ws)))[0]) / 10.0,
-            extra_equality=lambda x: (phase_margin(x) - pm_target) / 10.0,
+    def objective(x: np.ndarray) -> float:
+        return ((100.0 * x[2] - specs.phase_margin_deg) / 10.0) ** 2 + (x[3] / slope_weight) ** 2
+
+    def constraints(x: np.ndarray) -> np.ndarray:
+        return decode(x)[1]
+
+    # Deterministic global stage: a grid over the box, keep the feasible points.
+    axes = [np.linspace(lo, hi, grid_points) for lo, hi in bounds[:3]] + [
+        np.array([0.0, 0.05, 0.1, 0.2, 0.5, 1.0])
+    ]
+    candidates = []
+    for lam in axes[0]:
+        for mu in axes[1]:
+            for pm in axes[2]:
+                for slope in axes[3]:
+                    x = np.array([lam, mu, pm, slope])
+                    gains, cons, ise = decode(x)
+                    if cons.min() >= 0.0:
+                        candidates.append((objective(x), ise, x))
+    # The evidence for treating (40) as a penalty: flat-phase gain sets on a finer grid.
+    flat_candidates = flat_regulating = 0
+    if specs.flat_phase:
+        for lam in np.linspace(*lam_bounds, 21):
+            for mu in np.linspace(mu_min, mu_max, 19):
+                for pm in np.arange(5.0, pm_hi, 2.5):
+                    k = gains_for_crossover(lam, mu, pm, 0.0, w_c)
+                    if k is None or not np.all(k > 0.0):
+                        continue
+                    flat_candidates += 1
+                    flat_regulating += int(math.isfinite(_ise_and_radius(FOPIDGains(*map(float, k), lam, mu), dt_s)[0]))
+    if not candidates:
+        raise TuningError(
+            "no grid point meets the crossover, |T|, |S| and ISE constraints together; "
+            f"try a larger --ise-max-s (now {ise_limit:.4g} s) or wider bounds"
         )
-        if stage2 is not None and violation(stage2.x, lambda x: (phase_margin(x) - pm_target) / 10.0) > feasibility_tol:
-            stage2 = None
-    res = stage2 if stage2 is not None else stage1
-    gains = _unpack(res.x)
+    candidates.sort(key=lambda c: (c[0], c[1]))
+    best = None
+    for _, _, x0 in candidates[:n_starts]:
+        with np.errstate(all="ignore"):
+            res = optimize.minimize(
+                objective, x0, method="SLSQP", bounds=bounds,
+                constraints=[{"type": "ineq", "fun": constraints}],
+                options={"maxiter": maxiter, "ftol": 1e-9},
+            )
+        x = res.x if np.all(np.isfinite(res.x)) and constraints(res.x).min() >= -1e-6 else x0
+        key = (objective(x), decode(x)[2])
+        if best is None or key < best[0]:
+            best = (key, x, res)
+    _, x_best, res = best
+    gains = decode(x_best)[0]
     evaluation = evaluate_gains(gains, specs)
-    decay = sampled_loop_decay(gains)
-    checks = check_specs(evaluation, specs) + (
-        SpecCheck("sampled closed loop: max|e| in 4-5 s / e(0)", "(27)", "< 0.05", decay, "-", decay < 0.05),
-    )
+    sampled = evaluate_sampled_loop(gains, dt_s)
+    checks = check_specs(evaluation, specs, sampled)
+    pm_max = 100.0 * float(x_best[2])
     reasons = list(_reasons(checks, specs, pm_max, mu_max))
-    if not reached:
+    by_eq = {c.equation: c for c in checks}
+    if not by_eq["(38)"].met:
+        active = [
+            c.name + " " + c.equation
+            for c in checks
+            if (c.equation in ("(41)", "(42)") and c.achieved >= float(c.requested.split()[-1]) - 0.1)
+            or (c.equation == "ISE" and c.achieved >= 0.995 * specs.ise_limit_s)
+        ]
+        if active:
+            reasons.append("the phase margin is held down by the active constraints: " + ", ".join(active))
+    if specs.flat_phase and not by_eq["(40)"].met:
         reasons.append(
-            f"largest phase margin compatible with (39)-(42) is {pm_max:.1f} deg, reached only by a "
-            f"degenerate pure-derivative controller; returned the compromise at {pm_target:.1f} deg "
-            f"with the strongest disturbance rejection"
-            if stage2 is not None
-            else f"largest phase margin found compatible with (39)-(42) is {pm_max:.1f} deg"
+            f"phase slope (40) = 0 is not compatible with a regulating sampled loop: of {flat_candidates} "
+            f"flat-phase gain sets with positive gains on a 21 x 19 x 2.5-deg (lam, mu, pm) grid, "
+            f"{flat_regulating} give a stable loop with finite ISE"
+            + ("" if flat_regulating == 0 else " and none of those meets the other constraints")
+            + f"; the slope is traded against the phase margin (weight {slope_weight_deg_per_rad_s:g} deg/(rad/s) ~ 10 deg)"
         )
     return TuningResult(
         gains=gains,
         specs=specs,
         checks=checks,
         evaluation=evaluation,
+        sampled=sampled,
         feasible=all(c.met for c in checks),
         reasons=tuple(reasons),
         mu_max=mu_max,
         max_phase_margin_deg=pm_max,
-        phase_margin_target_deg=pm_target,
         optimizer_message=str(res.message),
+        flat_phase_regulating_count=flat_regulating,
+        flat_phase_candidates=flat_candidates,
     )
 
 
@@ -595,13 +727,20 @@ def _reasons(
             )
         elif c.equation == "(38)":
             reasons.append(
-                f"phase margin {specs.phase_margin_deg:g} deg not reached together with (39)-(42): "
+                f"phase margin {specs.phase_margin_deg:g} deg not reached together with (39), (41), (42) "
+                f"and the ISE target: "
                 f"best compromise {c.achieved:.1f} deg"
             )
         elif c.equation == "(27)":
             reasons.append(
-                f"the returned gains do not regulate the sampled double integrator (error ratio "
-                f"{c.achieved:.3g} after 5 s): do not use them"
+                f"{c.name}: {c.achieved:.4g}; the returned gains do not regulate the sampled double "
+                "integrator: do not use them"
+            )
+        elif c.equation == "(40)":
+            continue  # explained by tune_fopid, which knows its search
+        elif c.equation == "ISE":
+            reasons.append(
+                f"ISE {c.achieved:.4g} s above the target {c.requested} s together with the other constraints"
             )
         else:
             reasons.append(
@@ -628,9 +767,13 @@ def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ms-db", type=float, default=d.sensitivity_max_db, help="M_s of eq. (42)")
     parser.add_argument("--omega-t-rad-s", type=float, default=None, help="noise band start (default 10 w_c)")
     parser.add_argument("--omega-s-rad-s", type=float, default=None, help="disturbance band end (default w_c/10)")
-    parser.add_argument("--mu-max", type=float, default=1.0, help="upper bound on mu (default 1)")
-    parser.add_argument("--starts", type=int, default=16, help="number of optimiser starts")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the random starts")
+    parser.add_argument("--ise-max-s", type=float, default=None,
+                        help="ISE target of the sampled loop after a unit initial error "
+                             "(default 1.5 x that of the zeta=1 PD with the same crossover)")
+    parser.add_argument("--mu-max", type=float, default=1.0,
+                        help="upper bound on mu (default 1; pm = 100 deg needs mu > 1.11)")
+    parser.add_argument("--starts", type=int, default=6, help="number of SLSQP starts (best grid points)")
+    parser.add_argument("--seed", type=int, default=0, help="kept for compatibility: the tuner is deterministic")
     parser.add_argument("--strict", action="store_true", help="fail (non-zero exit) if any spec is not met")
 
 
@@ -642,6 +785,7 @@ def _specs_from_args(args: argparse.Namespace) -> FOPIDSpecs:
         sensitivity_max_db=args.ms_db,
         noise_from_rad_s=args.omega_t_rad_s,
         disturbance_below_rad_s=args.omega_s_rad_s,
+        ise_max_s=args.ise_max_s,
     )
 
 
@@ -693,7 +837,7 @@ def run_tune(args: argparse.Namespace) -> int:
         all_met = True
         for name, gains in sets.items():
             evaluation = evaluate_gains(gains, specs)
-            checks = check_specs(evaluation, specs)
+            checks = check_specs(evaluation, specs, evaluate_sampled_loop(gains))
             all_met &= all(c.met for c in checks)
             print(format_checks(f"{args.evaluate}: {_describe(gains)}", checks))
             print(_format_evaluation(evaluation))
@@ -701,17 +845,20 @@ def run_tune(args: argparse.Namespace) -> int:
         if args.strict and not all_met:
             raise TuningError(f"gains '{args.evaluate}' do not meet every spec")
         return 0
+    started = time.perf_counter()
     result = tune_fopid(specs, mu_max=args.mu_max, n_starts=args.starts, seed=args.seed)
-    print(format_checks(f"tuned: {_describe(result.gains)}", result.checks))
+    print(format_checks(f"tuned (mu <= {args.mu_max:g}): {_describe(result.gains)}", result.checks))
     print(_format_evaluation(result.evaluation))
     for reason in result.reasons:
         print(f"  not met: {reason}")
+    print(f"  tuned in {time.perf_counter() - started:.1f} s")
     if args.write:
         note = (
-            f"FOPID from deltasim.control.tuning.tune_fopid(mu_max={args.mu_max:g}, starts={args.starts}, "
-            f"seed={args.seed}) for pm={specs.phase_margin_deg:g} deg, w_c={specs.crossover_rad_s:g} rad/s, "
+            f"FOPID from deltasim.control.tuning.tune_fopid(mu_max={args.mu_max:g}, starts={args.starts}) "
+            f"(`deltasim tune --write`) for pm={specs.phase_margin_deg:g} deg, w_c={specs.crossover_rad_s:g} rad/s, "
             f"M_t={specs.complementary_max_db:g} dB for w >= {specs.omega_t_rad_s:g} rad/s, "
-            f"M_s={specs.sensitivity_max_db:g} dB for w <= {specs.omega_s_rad_s:g} rad/s; "
+            f"M_s={specs.sensitivity_max_db:g} dB for w <= {specs.omega_s_rad_s:g} rad/s, "
+            f"ISE <= {specs.ise_limit_s:.4g} s on the sampled loop; "
             + ("all specs met. " if result.feasible else "unmet: " + "; ".join(result.reasons) + ". ")
             + "IOPID from eq. (33) with zeta=1, omega_n=80 rad/s, beta=0.5 (kd=160.5)."
         )
