@@ -197,14 +197,17 @@ def scene_update_message(model: mujoco.MjModel, path_world_m: np.ndarray, time_s
 def frame_transforms_message(time_s: float, names: list[str], xpos: np.ndarray, xquat: np.ndarray) -> dict:
     """A ``foxglove.FrameTransforms`` placing each body frame `names[i]` in ``world``.
 
-    `xpos` (n, 3) and `xquat` (n, 4, MuJoCo's w-x-y-z order) are the poses of those bodies.
+    `xpos` (n, 3) and `xquat` (n, 4, MuJoCo's w-x-y-z order; arrays or nested lists) are the
+    poses of those bodies.
     """
     stamp = _stamp(time_s)
+    if isinstance(xpos, np.ndarray):
+        xpos, xquat = xpos.tolist(), np.asarray(xquat).tolist()
     return {"transforms": [
         {"timestamp": stamp, "parent_frame_id": WORLD_FRAME, "child_frame_id": name,
          "translation": {"x": p[0], "y": p[1], "z": p[2]},
          "rotation": {"x": q[1], "y": q[2], "z": q[3], "w": q[0]}}
-        for name, p, q in zip(names, xpos.tolist(), xquat.tolist())
+        for name, p, q in zip(names, xpos, xquat)
     ]}
 
 
@@ -273,15 +276,15 @@ class SceneLogger:
         # Interval index of every step (1e-9 guards against t*rate landing just below an integer).
         ticks = np.floor(t_s * self._rate_hz + 1e-9).astype(np.int64)
         first = np.flatnonzero(np.diff(ticks, prepend=self._last_tick) > 0)
+        xpos, xquat = body_xpos[first, 1:], body_xquat[first, 1:]
+        finite = np.isfinite(xpos).all(axis=(1, 2)) & np.isfinite(xquat).all(axis=(1, 2))
+        write, tf_id, names, dumps = self._writer.write_message, self._tf_id, self._names, orjson.dumps
         written = 0
-        for i in first.tolist():
-            xpos, xquat = body_xpos[i, 1:], body_xquat[i, 1:]
-            if not (np.isfinite(xpos).all() and np.isfinite(xquat).all()):
-                continue
-            time_s = float(t_s[i])
-            self._writer.write_message(self._tf_id, time_s, orjson.dumps(
-                frame_transforms_message(time_s, self._names, xpos, xquat)))
-            written += 1
+        # One tolist() per block: the per-message work is then plain Python lists.
+        for time_s, ok, p, q in zip(t_s[first].tolist(), finite.tolist(), xpos.tolist(), xquat.tolist()):
+            if ok:
+                write(tf_id, time_s, dumps(frame_transforms_message(time_s, names, p, q)))
+                written += 1
         self._last_tick = max(self._last_tick, int(ticks[-1]))
         scene_tick = int(math.floor(float(t_s[-1]) / self._scene_period_s + 1e-9))
         if scene_tick > self._last_scene_tick:
