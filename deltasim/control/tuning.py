@@ -16,13 +16,13 @@ with pm = 100°, ω_c = 38.86 rad/s, M_s = M_t = -20 dB (Section 4.1) and this p
 
 Feasibility: ∠C(jω) is the argument of a sum of three vectors with arguments 0, -90λ° and
 +90μ°; when λ + μ ≤ 2 they lie in one half-plane, so ∠C < 90μ° for every ω and k_p, k_i > 0.
-(For λ + μ > 2 the integral term can in principle add phase; the optimiser, searching
-λ ≤ 1.5, μ ≤ 1, found no phase margin above 90° compatible with (39)-(42) either. Imposing
-λ + μ ≤ 2 as a constraint made SLSQP stall at a far worse 45°, so it is not imposed.) The phase margin is ∠C(jω_c), so
-pm ≥ 90μ_max° cannot be met: pm = 100° needs μ > 1.11, and Table 4's μ = 0.88 caps it at 79.2°.
-As in the paper, the tuner minimises (pm - pm_req)² subject to (39)-(42); with the default
-bound μ ≤ 1 it therefore returns the largest phase margin that the other specs allow and reports
-the phase margin as not met, with this reason. ``mu_max > 1.11`` lifts the cap.
+The phase margin is ∠C(jω_c), so pm = 100° needs μ > 1.11, and Table 4's μ = 0.88 caps it at
+79.2°. :func:`tune_fopid` minimises the paper's (pm - pm_req)² subject to (39), (41), (42) and
+the paper's ISE target on the *sampled* loop (stable, ISE after a unit initial error bounded),
+with the flat phase (40) as a penalty: no flat-phase design with positive gains regulates the
+sampled loop (the tuner counts them and says so). With the default μ ≤ 1 it reports pm as not
+met, with this reason; ``mu_max > 1.11`` lifts the cap, and the tuner then reports which
+constraints are active instead.
 
 References
 ----------
