@@ -241,7 +241,8 @@ def render_video(run, out_path: str | Path, fps: float = 30.0, width: int = 640,
             renderer.update_scene(data, camera=camera)
             _add_path(renderer.scene, reference_world, REFERENCE_RGBA)
             shown = int(np.searchsorted(path_index, step, side="right"))
-            _add_path(renderer.scene, platform_world[:shown], PLATFORM_PATH_RGBA, 0.8 * PATH_RADIUS_M)
+            # Slightly thicker than the reference, so the path travelled shows over it.
+            _add_path(renderer.scene, platform_world[:shown], PLATFORM_PATH_RGBA, 1.4 * PATH_RADIUS_M)
             writer.append_data(renderer.render())
             if progress is not None:
                 progress((k + 1) / len(steps))
