@@ -6,4 +6,11 @@ L. Angel, J. Viola, "Fractional order PID for tracking control of a parallel rob
 manipulator type delta", ISA Transactions 79 (2018) 172-188.
 """
 
+import os as _os
+
 __version__ = "0.1.0"
+
+# MuJoCo fixes its OpenGL backend when it is first imported; without a display, offscreen
+# rendering (replay --video) needs EGL (Mesa's software renderer works here).
+if not _os.environ.get("DISPLAY"):
+    _os.environ.setdefault("MUJOCO_GL", "egl")
