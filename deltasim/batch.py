@@ -180,6 +180,13 @@ def batch_configs(
     for c in conditions:
         if c not in CONDITIONS:
             raise ConfigError(f"batch: unknown condition {c!r}; valid: {', '.join(CONDITIONS)}")
+    # A bad gains or parameter source would fail every run in its worker: say so once, up front.
+    from deltasim.control.gains import load_gains
+    from deltasim.dynamics import load_parameters
+
+    for c in controllers:
+        load_gains(c, gains_source)
+    load_parameters(parameters_source)
     configs = [
         RunConfig(
             trajectory=trajectory, controller=controller, gains_source=gains_source,
@@ -269,10 +276,21 @@ def run_batch(
     executor = executor or SerialExecutor()
     started = time.perf_counter()
     outcomes: list[RunOutcome] = []
-    for outcome in executor.map_unordered(run_job, [RunJob(c, out) for c in configs]):
-        outcomes.append(outcome)
-        if progress is not None:
-            progress(outcome, len(outcomes), len(configs))
+    try:
+        for outcome in executor.map_unordered(run_job, [RunJob(c, out) for c in configs]):
+            outcomes.append(outcome)
+            if progress is not None:
+                progress(outcome, len(outcomes), len(configs))
+    except Exception as exc:  # the engine lost jobs (a worker died, ...): report them as failed runs
+        lost = f"executor error: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}".rstrip(": ")
+        done = {o.run_name for o in outcomes}
+        for config in configs:
+            if config.run_name not in done:
+                outcome = RunOutcome(config.run_name, config.scenario.condition, config.trajectory.name, config.controller,
+                                     RunStatus.FAILED, lost, 0.0, 0.0)
+                outcomes.append(outcome)
+                if progress is not None:
+                    progress(outcome, len(outcomes), len(configs))
     wall = time.perf_counter() - started
     outcomes.sort(key=RunOutcome.sort_key)
     results_path = write_results_csv(outcomes, out / RESULTS_FILE)

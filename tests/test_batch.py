@@ -117,6 +117,22 @@ def test_a_crashing_run_is_reported_and_the_rest_complete(tmp_path, monkeypatch)
     assert by_name["short_iopid"].ok
 
 
+class _LosesJobs:
+    """An engine whose workers die after the first job (like a BrokenProcessPool)."""
+
+    def map_unordered(self, fn, jobs):
+        jobs = list(jobs)
+        yield fn(jobs[0])
+        raise RuntimeError("worker process died")
+
+
+def test_jobs_lost_by_the_executor_are_reported_as_failed_runs(tmp_path):
+    result = run_batch(batch_configs([SHORT], conditions=("nominal",)), tmp_path, executor=_LosesJobs())
+    assert [o.status for o in result.outcomes] == [RunStatus.OK, RunStatus.FAILED]
+    assert "worker process died" in result.outcomes[1].reason
+    assert len(read_results_csv(result.results_path)) == SIGNALS_PER_RUN
+
+
 def test_cli_batch_exit_status_and_files(tmp_path, capsys):
     trajectory = tmp_path / "short.json"
     trajectory.write_text(json.dumps({"name": "short", "waypoints_mm": [[0, 0, 360], [0, 0, 400], [30, 0, 400]]}))
@@ -140,6 +156,7 @@ def test_cli_batch_exit_status_and_files(tmp_path, capsys):
     (dict(controllers=("pid",)), "unknown controller"),
     (dict(conditions=("storm",)), "unknown condition"),
     (dict(conditions=()), "at least one"),
+    (dict(gains_source="no_such_gains"), "no_such_gains"),
 ])
 def test_batch_configs_checks_its_inputs(kwargs, match):
     with pytest.raises(ConfigError, match=match):
