@@ -435,13 +435,19 @@ def cmd_batch(args) -> int:
         trajectories, args.ctrl, args.condition, scenario=scenario_from_args(args, "nominal"), seed=args.seed,
         gains_source=args.gains, parameters_source=args.model, fopid_derivative=args.fopid_derivative,
     )
-    executor = make_executor(args.jobs)
+    with make_executor(args.jobs) as executor:
+        return _run_cli_batch(args, configs, executor)
+
+
+def _run_cli_batch(args, configs, executor) -> int:
     started = time.perf_counter()
     print(f"deltasim batch: {len(configs)} runs on {getattr(executor, 'workers', 1)} worker process(es) -> {args.out}",
           file=sys.stderr, flush=True)
     result = run_batch(configs, args.out, executor=executor,
                        progress=None if args.quiet else progress_printer(started=started),
-                       settings={"command": "deltasim batch " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "deltasim batch"})
+                       settings={"trajectories": sorted({c.trajectory.name for c in configs}),
+                                 "controllers": _unique(c.controller for c in configs),
+                                 "conditions": _unique(c.scenario.condition for c in configs)})
     print(f"runs finished in {result.wall_time_s:.1f} s wall "
           f"({sum(o.wall_time_s for o in result.outcomes):.1f} s of run time); results: {result.results_path}", file=sys.stderr)
     if not args.no_report:

@@ -11,6 +11,7 @@ The contract an engine must keep:
   plain picklable value (frozen dataclasses of numbers, strings and paths). Workers share
   nothing with the caller except the file system: a job writes its files under paths it
   carries, and returns a small summary.
+- ``close()`` releases the workers; `map_unordered` may be called several times before it.
 - ``map_unordered`` yields one result per job, in completion order (the caller sorts; it never
   relies on order). It yields each result as soon as it exists, so progress can be shown.
 - `fn` reports expected failures in its result (the batch's `RunOutcome.status`); an
@@ -42,6 +43,10 @@ class Executor(Protocol):
         """Yield ``fn(job)`` for every job, in completion order."""
         ...
 
+    def close(self) -> None:
+        """Release the engine's workers (called once the batch and its report are done)."""
+        ...
+
 
 class SerialExecutor:
     """Runs every job in the calling process, one after the other (``--jobs 1``; debugging, tests)."""
@@ -60,9 +65,22 @@ class SerialExecutor:
         if errors:
             raise errors[0]
 
+    def close(self) -> None:
+        """Nothing to release (engines with workers shut them down here)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
 
 class ProcessExecutor:
     """A local pool of worker processes (`concurrent.futures.ProcessPoolExecutor`).
+
+    The pool starts at the first `map_unordered` and is reused by the next ones (the batch's runs,
+    then the report's figures), so the workers' imports are paid once; `close` (or leaving a
+    ``with`` block) shuts it down.
 
     Parameters
     ----------
@@ -78,28 +96,49 @@ class ProcessExecutor:
             raise ConfigError(f"number of worker processes must be >= 1, got {workers!r}")
         self.workers = int(workers)
         self.start_method = start_method
+        self._pool: concurrent.futures.ProcessPoolExecutor | None = None
+
+    def _get_pool(self) -> concurrent.futures.ProcessPoolExecutor:
+        if self._pool is None:
+            context = multiprocessing.get_context(self.start_method)
+            self._pool = concurrent.futures.ProcessPoolExecutor(max_workers=self.workers, mp_context=context)
+        return self._pool
 
     def map_unordered(self, fn: Callable[[J], R], jobs: Iterable[J]) -> Iterator[R]:
         jobs = list(jobs)
         if not jobs:
             return
-        context = multiprocessing.get_context(self.start_method)
+        pool = self._get_pool()
         errors: list[BaseException] = []
-        with concurrent.futures.ProcessPoolExecutor(max_workers=min(self.workers, len(jobs)), mp_context=context) as pool:
-            futures = [pool.submit(fn, job) for job in jobs]
-            try:
-                for future in concurrent.futures.as_completed(futures):
-                    exc = future.exception()
-                    if exc is not None:
-                        errors.append(exc)
-                        continue
-                    yield future.result()
-            except BaseException:
-                for future in futures:
-                    future.cancel()
-                raise
+        futures = [pool.submit(fn, job) for job in jobs]
+        try:
+            for future in concurrent.futures.as_completed(futures):
+                exc = future.exception()
+                if exc is not None:
+                    errors.append(exc)
+                    continue
+                yield future.result()
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            self.close()
+            raise
+        if any(isinstance(e, concurrent.futures.process.BrokenProcessPool) for e in errors):
+            self.close()  # a dead pool cannot be reused; the next call starts a new one
         if errors:
             raise errors[0]
+
+    def close(self) -> None:
+        """Shut the worker processes down (waits for running jobs)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def default_jobs() -> int:

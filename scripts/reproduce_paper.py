@@ -94,7 +94,11 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     out = args.out.resolve()
-    executor = make_executor(args.jobs)
+    with make_executor(args.jobs) as executor:
+        return _reproduce(args, out, executor)
+
+
+def _reproduce(args, out: Path, executor) -> int:
     configs = batch_configs([named_trajectory(n) for n in TRAJECTORY_NAMES], scenario=Scenario(), seed=args.seed)
     started = time.perf_counter()
     print(f"reproduce: {len(configs)} runs on {args.jobs} worker process(es) -> {out}", file=sys.stderr)

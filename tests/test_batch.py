@@ -72,7 +72,10 @@ def test_every_run_keeps_its_log_and_metrics(serial_batch):
 
 def test_same_seed_gives_byte_identical_results_on_any_executor(serial_batch, tmp_path):
     # the rerun uses two worker processes: results cannot depend on where a run executes
-    again = run_batch(_configs(), tmp_path, executor=ProcessExecutor(2))
+    with ProcessExecutor(2) as executor:
+        again = run_batch(_configs(), tmp_path, executor=executor)
+        # the pool is reused by a second call (the report's figures do that)
+        assert sorted(executor.map_unordered(_square, [1, 2])) == [1, 4]
     assert again.results_path.read_bytes() == serial_batch.results_path.read_bytes()
 
 
