@@ -25,6 +25,7 @@ import os
 import struct
 import zlib
 from array import array
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from io import BytesIO
 from functools import lru_cache
@@ -249,11 +250,12 @@ class RunLogWriter:
         Written as the `/metadata` message at t = 0 and as the MCAP metadata record
         ``"deltasim"`` (each top-level value as JSON text).
     chunk_size : int, default 262144
-        Uncompressed bytes after which the open chunk is closed and written. A step's three
-        messages take about 1 kB, so the default holds about 0.26 s of a 1 kHz run.
-    flush_period_s : float, default 0.25
-        Simulated time after which the open chunk is closed, compressed, written and the file
-        flushed, whatever its size: at most this much of the run is lost if the process dies.
+        Uncompressed bytes after which the open chunk is closed and written. A step's messages
+        take about 1 kB, so a chunk is normally closed by `flush_period_s` first.
+    flush_period_s : float, default 0.125
+        Simulated time after which the open chunk is closed and handed to the writer thread,
+        which compresses it, writes it and flushes the file. At most one chunk is in flight, so
+        a killed process loses at most two flush periods (0.25 s of simulated time).
     compression : {"zstd", "lz4", "none"}, default "zstd"
         Chunk compression. zstd runs at level 1 (about 2.5 us per step here, ~4x smaller).
 
@@ -270,7 +272,7 @@ class RunLogWriter:
         path: str | os.PathLike,
         metadata: Mapping[str, Any],
         chunk_size: int = 256 * 1024,
-        flush_period_s: float = 0.25,
+        flush_period_s: float = 0.125,
         compression: str = "zstd",
     ):
         if not isinstance(metadata, Mapping):
@@ -302,6 +304,10 @@ class RunLogWriter:
         self._flush_period_ns = int(round(flush_period_s * _NS_PER_S))
         self._deadline_ns = self._flush_period_ns
         self._stream = open(self.path, "wb")
+        # Chunk compression and file writes run on one background thread, in submission order:
+        # zstd and file I/O release the GIL, so they overlap the simulation's next steps.
+        self._io = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap-writer")
+        self._io_future: Future | None = None
         self._closed = False
         self._schemas: dict[int, Schema] = {}
         self._channels: dict[int, Channel] = {}
@@ -326,7 +332,7 @@ class RunLogWriter:
         self._control_id = ids[CONTROL_TOPIC]
         self._add_metadata(METADATA_NAME, metadata_record)
         self.write_message(ids[METADATA_TOPIC], 0.0, metadata_json)
-        self._stream.flush()
+        self._submit_io(self._stream.flush)
         self._reference_index = self._indexes.setdefault(self._reference_id, array("Q"))
         self._state_index = self._indexes.setdefault(self._state_id, array("Q"))
         self._control_index = self._indexes.setdefault(self._control_id, array("Q"))
@@ -483,14 +489,32 @@ class RunLogWriter:
             self._check_step_shapes({"position_ref_mm": columns[1][0], "alpha_rad": columns[5][0], "torque_nm": columns[12][0]})
         if not columns[0][0] >= 0.0:
             raise LogError(f"time_s must be a non-negative number, got {columns[0][0]}")
-        dumps = orjson.dumps
+        dumps, pack, chunk = orjson.dumps, _MESSAGE_HEADER.pack, self._chunk
+        ref_index, state_index, control_index = self._reference_index, self._state_index, self._control_index
+        ref_id, state_id, control_id = self._reference_id, self._state_id, self._control_id
+        seq = self._step
         for (ts, pr, ar, adr, addr, a, ad, am, adm, pp, lc, tilt, tq, dist) in zip(*columns):
+            # Same records as `_append_step`, unrolled here: this loop is the logging cost.
+            t = int(ts * _NS_PER_S + 0.5)
             ref = dumps({"position_mm": pr, "alpha_rad": ar, "alpha_dot_rad_s": adr, "alpha_ddot_rad_s2": addr})
             state = dumps({"alpha_rad": a, "alpha_dot_rad_s": ad, "alpha_measured_rad": am,
                            "alpha_dot_measured_rad_s": adm, "platform_position_mm": pp,
                            "loop_closure_error_mm": lc, "platform_tilt_deg": tilt})
             control = dumps({"torque_nm": tq, "disturbance_nm": dist})
-            self._append_step(int(ts * _NS_PER_S + 0.5), ts, ref, state, control)
+            ref_index.append(t)
+            ref_index.append(len(chunk))
+            chunk += pack(_MESSAGE_OPCODE, _MESSAGE_FIXED_LEN + len(ref), ref_id, seq, t, t) + ref
+            state_index.append(t)
+            state_index.append(len(chunk))
+            chunk += pack(_MESSAGE_OPCODE, _MESSAGE_FIXED_LEN + len(state), state_id, seq, t, t) + state
+            control_index.append(t)
+            control_index.append(len(chunk))
+            chunk += pack(_MESSAGE_OPCODE, _MESSAGE_FIXED_LEN + len(control), control_id, seq, t, t) + control
+            seq += 1
+            if t >= self._deadline_ns or len(chunk) >= self._chunk_size:
+                self._step, self._last_time_s = seq, ts
+                self._finish_chunk(t)
+        self._step, self._last_time_s = seq, ts
 
     def _append_step(self, t: int, time_s: float, ref: bytes, state: bytes, control: bytes) -> None:
         chunk = self._chunk
@@ -521,6 +545,7 @@ class RunLogWriter:
         """Close the open chunk and hand everything written so far to the operating system."""
         self._check_open()
         self._finish_chunk(None)
+        self._wait_io()
 
     def close(self, complete: bool = True, reason: str = "") -> None:
         """Write the status record and the summary, then close the file. Idempotent.
@@ -539,9 +564,11 @@ class RunLogWriter:
             self._add_metadata(STATUS_NAME, _encode_metadata_record(
                 {"complete": bool(complete), "reason": str(reason),
                  "end_time_s": float(self._last_time_s)}))
+            self._wait_io()
             self._write_summary()
         finally:
             self._closed = True
+            self._io.shutdown(wait=True)
             self._stream.close()
 
     @property
@@ -565,60 +592,86 @@ class RunLogWriter:
                 raise LogError(f"write_step: {name} must have 3 elements, got shape {np.shape(value)}")
         self._checked = True
 
+    def _submit_io(self, fn, *args) -> None:
+        """Run `fn(*args)` on the writer thread after everything submitted before it."""
+        previous = self._io_future
+        if previous is not None and previous.done() and previous.exception() is not None:
+            raise LogError(f"{self.path}: writing failed: {previous.exception()}")
+        self._io_future = self._io.submit(fn, *args)
+
+    def _wait_io(self) -> None:
+        """Block until the writer thread has written everything submitted so far."""
+        if self._io_future is not None:
+            try:
+                self._io_future.result()
+            except OSError as exc:
+                raise LogError(f"{self.path}: writing failed: {exc}") from None
+
     def _write_record(self, record) -> None:
         builder = RecordBuilder()
         record.write(builder)
-        self._stream.write(builder.end())
+        self._submit_io(self._stream.write, builder.end())
 
     def _add_metadata(self, name: str, values: dict[str, str]) -> None:
-        offset = self._stream.tell()
         builder = RecordBuilder()
         Metadata(name=name, metadata=values).write(builder)
-        data = builder.end()
+        self._metadata_count += 1
+        self._submit_io(self._write_metadata, name, builder.end())
+
+    def _write_metadata(self, name: str, data: bytes) -> None:  # writer thread
+        offset = self._stream.tell()
         self._stream.write(data)
         self._metadata_indexes.append(MetadataIndex(offset=offset, length=len(data), name=name))
-        self._metadata_count += 1
 
     def _finish_chunk(self, trigger_ns: int | None, flush: bool = True) -> None:
         if trigger_ns is not None:
             self._deadline_ns = trigger_ns + self._flush_period_ns
-        chunk_data = bytes(self._chunk)
-        if chunk_data:
-            indexes = {cid: idx for cid, idx in self._indexes.items() if idx}
-            start = min(min(idx[0::2]) for idx in indexes.values())
-            end = max(max(idx[0::2]) for idx in indexes.values())
-            if self._compress is None:
-                compression, data = "", chunk_data
-            else:
-                compression, data = self._compression, self._compress(chunk_data)
-            chunk = Chunk(compression=compression, data=data, message_start_time=start,
-                          message_end_time=end, uncompressed_crc=zlib.crc32(chunk_data),
-                          uncompressed_size=len(chunk_data))
-            builder = RecordBuilder()
-            chunk.write(builder)
-            chunk_record = builder.end()
-            chunk_offset = self._stream.tell()
-            self._stream.write(chunk_record)
-            index_offset = chunk_offset + len(chunk_record)
-            index_offsets: dict[int, int] = {}
-            index_bytes = bytearray()
-            for cid, idx in indexes.items():
-                index_offsets[cid] = index_offset + len(index_bytes)
-                entries = idx.tobytes()
-                # MessageIndex: channel id, byte length of the (time, offset) array, the array
-                index_bytes += _RECORD_PREFIX.pack(Opcode.MESSAGE_INDEX, 2 + 4 + len(entries))
-                index_bytes += struct.pack("<HI", cid, len(entries)) + entries
-                self._message_counts[cid] += len(idx) // 2
-                del idx[:]
-            self._stream.write(index_bytes)
-            self._chunk_indexes.append(ChunkIndex(
-                message_start_time=start, message_end_time=end, chunk_start_offset=chunk_offset,
-                chunk_length=len(chunk_record), message_index_offsets=index_offsets,
-                message_index_length=len(index_bytes), compression=compression,
-                compressed_size=len(data), uncompressed_size=len(chunk_data)))
+        if self._chunk:
+            chunk_data = bytes(self._chunk)
+            indexes = {}
+            for cid, idx in self._indexes.items():
+                if idx:
+                    indexes[cid] = (idx.tobytes(), min(idx[0::2]), max(idx[0::2]))
+                    self._message_counts[cid] += len(idx) // 2
+                    del idx[:]
+            start = min(v[1] for v in indexes.values())
+            end = max(v[2] for v in indexes.values())
             self._start_ns = start if self._start_ns is None else min(self._start_ns, start)
             self._end_ns = max(self._end_ns, end)
             self._chunk.clear()
+            # At most one chunk in flight: a killed process loses at most two flush periods.
+            self._wait_io()
+            self._submit_io(self._write_chunk, chunk_data, indexes, start, end, flush)
+        elif flush:
+            self._submit_io(self._stream.flush)
+
+    def _write_chunk(self, chunk_data: bytes, indexes: dict, start: int, end: int, flush: bool) -> None:  # writer thread
+        if self._compress is None:
+            compression, data = "", chunk_data
+        else:
+            compression, data = self._compression, self._compress(chunk_data)
+        chunk = Chunk(compression=compression, data=data, message_start_time=start,
+                      message_end_time=end, uncompressed_crc=zlib.crc32(chunk_data),
+                      uncompressed_size=len(chunk_data))
+        builder = RecordBuilder()
+        chunk.write(builder)
+        chunk_record = builder.end()
+        chunk_offset = self._stream.tell()
+        self._stream.write(chunk_record)
+        index_offset = chunk_offset + len(chunk_record)
+        index_offsets: dict[int, int] = {}
+        index_bytes = bytearray()
+        for cid, (entries, _, _) in indexes.items():
+            index_offsets[cid] = index_offset + len(index_bytes)
+            # MessageIndex: channel id, byte length of the (time, offset) array, the array
+            index_bytes += _RECORD_PREFIX.pack(Opcode.MESSAGE_INDEX, 2 + 4 + len(entries))
+            index_bytes += struct.pack("<HI", cid, len(entries)) + entries
+        self._stream.write(index_bytes)
+        self._chunk_indexes.append(ChunkIndex(
+            message_start_time=start, message_end_time=end, chunk_start_offset=chunk_offset,
+            chunk_length=len(chunk_record), message_index_offsets=index_offsets,
+            message_index_length=len(index_bytes), compression=compression,
+            compressed_size=len(data), uncompressed_size=len(chunk_data)))
         if flush:
             self._stream.flush()
 

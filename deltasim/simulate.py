@@ -88,6 +88,9 @@ class RunResult:
     reason: str
     steps: int
     wall_time_s: float
+    """Whole call, set-up (model, reference, controller, log header) included."""
+    loop_wall_time_s: float
+    """The 1 kHz loop alone (stepping, control, logging)."""
     log_path: Path | None
     metrics_path: Path | None
     series: dict
@@ -190,8 +193,9 @@ def simulate(
     s_torque = np.empty((n, 3))
     s_pose = np.empty((n, 7))
     s_violation = np.empty((n, plant.loop_violation_view.size))
-    s_body_xpos = np.empty((n,) + plant.data.xpos.shape)  # world-frame body poses, for the 3D view
-    s_body_xquat = np.empty((n,) + plant.data.xquat.shape)
+    # World-frame body poses for the 3D view, kept only at the /tf rate (NaN elsewhere).
+    s_body_xpos = np.full((n,) + plant.data.xpos.shape, np.nan)
+    s_body_xquat = np.full((n,) + plant.data.xquat.shape, np.nan)
     s_platform = np.empty((n, 3))
     s_closure = np.empty(n)
     s_tilt = np.empty(n)
@@ -200,6 +204,8 @@ def simulate(
     ref_alpha, ref_alpha_dot, ref_alpha_ddot = reference.alpha_rad, reference.alpha_dot_rad_s, reference.alpha_ddot_rad_s2
     ref_position_mm = reference.position_m * 1e3
     scene = SceneLogger(writer, plant.model, config.geometry, ref_position_mm) if writer is not None else None
+    # /tf is sampled on the first step of each 1/rate interval: every `pose_every` steps.
+    pose_every = max(1, int(round(1.0 / (scene.rate_hz * config.dt_s)))) if scene is not None else n + 1
     # A sin α + B cos α = R sin(α + φ): one ufunc call per step instead of four.
     inertia, offset = terms.inertia, terms.offset
     amplitude, phase = np.hypot(terms.sin_coef, terms.cos_coef), np.arctan2(terms.cos_coef, terms.sin_coef)
@@ -243,13 +249,15 @@ def simulate(
                 s_alpha[lg], s_alpha_dot[lg], s_meas[lg], s_meas_dot[lg], s_platform[lg],
                 s_closure[lg], s_tilt[lg], s_torque[lg], disturbance[lg],
             )
-            scene.write_block(t_s[lg], s_body_xpos[lg], s_body_xquat[lg])
+            sampled = np.arange(-(-block_start // pose_every) * pose_every, last, pose_every)
+            scene.write_block(t_s[sampled], s_body_xpos[sampled], s_body_xquat[sampled])
         block_start = stop
         if failure is not None:
             raise DivergenceError(failure[1], float(t_s[last]))
         if progress is not None:
             progress(stop / n)
 
+    loop_started = time.perf_counter()
     try:
         for k in range(n):
             measured = alpha_v + noise[k]
@@ -276,8 +284,9 @@ def simulate(
             for _ in substeps:
                 mj_step(model, data)
             s_violation[k] = violation_v
-            s_body_xpos[k] = body_xpos_v
-            s_body_xquat[k] = body_xquat_v
+            if k % pose_every == 0:
+                s_body_xpos[k] = body_xpos_v
+                s_body_xquat[k] = body_xquat_v
             if k + 1 - block_start >= BLOCK_STEPS:
                 finish_block(k + 1)
         finish_block(n)
@@ -291,6 +300,7 @@ def simulate(
         raise
     if writer is not None:
         writer.close(complete=True)
+    loop_wall_s = time.perf_counter() - loop_started
     indexes = performance_indexes(ref_position_mm, s_platform, ref_alpha, s_alpha, ref_alpha_dot, s_alpha_dot, s_torque)
     series = dict(
         t_s=t_s, reference_position_mm=ref_position_mm, platform_position_mm=s_platform,
@@ -299,7 +309,7 @@ def simulate(
         torque_nm=s_torque, disturbance_nm=disturbance, loop_closure_error_mm=s_closure, platform_tilt_deg=s_tilt,
         body_xpos_m=s_body_xpos, body_xquat=s_body_xquat,
     )
-    return RunResult(config, indexes, True, "", n, time.perf_counter() - started, Path(log_path) if log_path else None, None, series)
+    return RunResult(config, indexes, True, "", n, time.perf_counter() - started, loop_wall_s, Path(log_path) if log_path else None, None, series)
 
 
 def _first_failure(t_s, alpha, torque, closure_mm, physics_reset: bool):

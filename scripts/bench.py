@@ -42,19 +42,20 @@ def raw_physics(payload_kg: float, steps: int) -> float:
     return (time.perf_counter() - start) / steps
 
 
-def closed_loop(traj: str, ctrl: str, log: bool, repeat: int) -> tuple[float, int, float]:
-    """(best wall seconds, steps, simulated seconds) of one run."""
+def closed_loop(traj: str, ctrl: str, log: bool, repeat: int) -> tuple[float, float, int, float]:
+    """(best wall seconds, best loop-only seconds, steps, simulated seconds) of one run."""
     from deltasim.simulate import RunConfig, simulate
     from deltasim.trajectory import named_trajectory
 
     config = RunConfig(trajectory=named_trajectory(traj), controller=ctrl)
-    best = np.inf
+    best, best_loop = np.inf, np.inf
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(repeat):
             start = time.perf_counter()
             result = simulate(config, log_path=Path(tmp) / "bench.mcap" if log else None)
             best = min(best, time.perf_counter() - start)
-    return best, result.steps, float(result.series["t_s"][-1])
+            best_loop = min(best_loop, result.loop_wall_time_s)
+    return best, best_loop, result.steps, float(result.series["t_s"][-1])
 
 
 def controller_cost(ctrl: str, steps: int) -> float:
@@ -72,17 +73,20 @@ def controller_cost(ctrl: str, steps: int) -> float:
 
 
 def logging_cost(steps: int) -> float:
-    """Seconds per `RunLogWriter.write_step` (three messages), zstd chunks."""
+    """Seconds per step of `RunLogWriter.write_steps` in blocks of 100 (three messages a step,
+    zstd chunks), as the loop calls it."""
     from deltasim.logs import RunLogWriter
 
     rng = np.random.default_rng(0)
-    rows = rng.normal(size=(steps, 3))
+    r = rng.normal(size=(steps, 3))
+    s = rng.normal(size=steps)
+    t = np.arange(steps) * 1e-3
     with tempfile.TemporaryDirectory() as tmp:
         writer = RunLogWriter(Path(tmp) / "bench.mcap", {"bench": True})
         start = time.perf_counter()
-        for k in range(steps):
-            r = rows[k]
-            writer.write_step(k * 1e-3, r, r, r, r, r, r, r, r, r, 1e-4, 1e-3, r, r)
+        for k in range(0, steps, 100):
+            b = slice(k, k + 100)
+            writer.write_steps(t[b], r[b], r[b], r[b], r[b], r[b], r[b], r[b], r[b], r[b], s[b], s[b], r[b], r[b])
         writer.close()
         return (time.perf_counter() - start) / steps
 
@@ -108,13 +112,14 @@ def main() -> None:
     print(f"\n2. closed loop, {args.traj} with {args.ctrl} (best of {args.repeat}; includes set-up: model load, reference, CTC terms)")
     rows = {}
     for log in (False, True):
-        wall, steps, sim_s = closed_loop(args.traj, args.ctrl, log, args.repeat)
-        per_step = wall / steps
+        wall, loop, steps, sim_s = closed_loop(args.traj, args.ctrl, log, args.repeat)
+        per_step = loop / steps
         rows[log] = per_step
         label = "with MCAP log" if log else "no log"
-        print(f"   {label:14s} {wall:6.3f} s wall for {sim_s:.2f} s simulated = {sim_s / wall:5.1f}x real time; "
-              f"{per_step * 1e6:6.1f} us/step = {per_step / physics:4.2f}x physics; "
-              f"controller+logging+loop = {(per_step - physics) / physics:4.2f}x physics")
+        print(f"   {label:14s} whole run {wall:6.3f} s for {sim_s:.2f} s simulated = {sim_s / wall:5.1f}x real time "
+              f"(set-up {wall - loop:5.3f} s); loop alone {sim_s / loop:5.1f}x real time, "
+              f"{per_step * 1e6:5.1f} us/step = {per_step / physics:4.2f}x physics, of which "
+              f"controller+logging+loop {(per_step - physics) / physics:4.2f}x physics")
 
     print("\n3. parts, per control step")
     c = controller_cost(args.ctrl, 20000)
@@ -122,7 +127,8 @@ def main() -> None:
     print(f"   physics (mj_step)        {physics * 1e6:6.1f} us  1.00x")
     print(f"   controller ({args.ctrl})      {c * 1e6:6.1f} us  {c / physics:4.2f}x physics")
     print(f"   log write (3 messages)   {w * 1e6:6.1f} us  {w / physics:4.2f}x physics")
-    print(f"   rest of the loop (CTC law, sensors, bookkeeping) {(rows[True] - physics - c - w) * 1e6:6.1f} us  {(rows[True] - physics - c - w) / physics:4.2f}x physics")
+    rest = rows[True] - physics - c - w
+    print(f"   rest (CTC law, sensors, checks, Foxglove /tf) {rest * 1e6:6.1f} us  {rest / physics:4.2f}x physics")
 
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\n4. peak resident memory of this process: {rss_mb:.0f} MB")
@@ -133,7 +139,7 @@ def main() -> None:
 
         with tempfile.TemporaryDirectory() as tmp:
             start = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "deltasim.cli", "batch", "--jobs", str(args.jobs), "--out", tmp], check=True, stdout=subprocess.DEVNULL)
+            subprocess.run([sys.executable, "-m", "deltasim.cli", "batch", "--jobs", str(args.jobs), "--out", tmp], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             wall = time.perf_counter() - start
         print(f"\n5. full default batch (3 trajectories x 2 controllers x 4 conditions = 24 runs, --jobs {args.jobs}): {wall:.1f} s wall")
 

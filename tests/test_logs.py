@@ -208,7 +208,7 @@ import os, signal, sys
 sys.path.insert(0, {tests!r})
 from test_logs import make_steps, write_steps, METADATA
 from deltasim.logs import RunLogWriter
-writer = RunLogWriter({path!r}, METADATA, flush_period_s=0.25)
+writer = RunLogWriter({path!r}, METADATA)
 write_steps(writer, make_steps(), stop={n})
 os.kill(os.getpid(), signal.SIGKILL)
 """
@@ -224,8 +224,8 @@ def test_killed_writer_leaves_a_readable_log(tmp_path, steps):
     assert not run.complete
     assert "never closed" in run.reason
     assert run.metadata == METADATA
-    # A chunk is flushed once 0.25 s of simulated time has passed since the last one, so at
-    # most 250 steps of the 900 written are lost.
+    # A chunk is handed to the writer thread every 0.125 s of simulated time and at most one is
+    # in flight, so at most 250 steps of the 900 written are lost.
     assert n - 250 <= len(run) < n
     assert_prefix(run, steps)
 
