@@ -38,7 +38,7 @@ from typing import Callable, Iterable, Sequence
 
 from deltasim.errors import ConfigError, DeltaSimError, DivergenceError
 from deltasim.executors import Executor, SerialExecutor, default_jobs, make_executor
-from deltasim.metrics import flatten
+from deltasim.metrics import flatten, read_numeric_csv
 from deltasim.scenarios import CONDITIONS, Scenario
 from deltasim.simulate import RunConfig, simulate, write_metrics
 from deltasim.trajectory import TRAJECTORY_NAMES, TrajectorySpec
@@ -321,21 +321,7 @@ def write_results_csv(outcomes: Iterable[RunOutcome], path: str | Path) -> Path:
 
 def read_results_csv(path: str | Path) -> dict[tuple[str, str, str, str, str], float]:
     """``{(condition, trajectory, controller, index, signal): value}`` from a ``results.csv``."""
-    path = Path(path)
-    try:
-        with open(path, newline="") as f:
-            reader = csv.DictReader(f)
-            if reader.fieldnames is None or tuple(reader.fieldnames) != RESULTS_COLUMNS:
-                raise ConfigError(f"{path}: expected columns {','.join(RESULTS_COLUMNS)}, got {reader.fieldnames}")
-            out = {}
-            for line, row in enumerate(reader, start=2):
-                try:
-                    out[tuple(row[c] for c in RESULTS_COLUMNS[:-1])] = float(row["value"])
-                except (TypeError, ValueError):
-                    raise ConfigError(f"{path}:{line}: malformed row {row}") from None
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    return out
+    return {fields: value for fields, (value,) in read_numeric_csv(path, RESULTS_COLUMNS, n_numeric=1, error=ConfigError)}
 
 
 def _write_manifest(path: Path, configs, outcomes, wall_s: float, executor, settings: dict) -> Path:

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from deltasim.config import dataclass_kwargs
 from deltasim.errors import GeometryError
 
 GRAVITY_M_S2 = 9.81
@@ -148,12 +149,7 @@ class DeltaGeometry:
     @classmethod
     def from_dict(cls, data: dict) -> "DeltaGeometry":
         """Build from `to_dict` output; unknown keys are an error that names them."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise GeometryError(f"geometry: unknown field(s) {unknown}; valid: {sorted(names)}")
-        kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
-        return cls(**kwargs)
+        return cls(**dataclass_kwargs(cls, data, "geometry", GeometryError))
 
     @classmethod
     def from_json(cls, path: str | Path) -> "DeltaGeometry":

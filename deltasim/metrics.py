@@ -199,23 +199,33 @@ def load_paper_results(path: str | os.PathLike | None = None) -> dict[tuple[str,
     """
     path = _DEFAULT_PAPER_RESULTS if path is None else Path(path)
     columns = ("condition", "trajectory", "index", "signal", "fopid", "iopid")
+    return {
+        tuple(fields[:4]): (fopid, iopid)
+        for fields, (fopid, iopid) in read_numeric_csv(path, columns, n_numeric=2, error=ValueError)
+    }
+
+
+def read_numeric_csv(path: str | os.PathLike, columns: tuple[str, ...], n_numeric: int, error: type[Exception]):
+    """Rows of a CSV with exactly `columns`, the last `n_numeric` of them numbers, as
+    ``[(text fields, number fields)]``; any deviation raises `error` with the file and line."""
+    path = Path(path)
+    rows = []
     try:
         with open(path, newline="") as f:
             reader = csv.DictReader(f)
-            if reader.fieldnames is None or tuple(reader.fieldnames) != columns:
-                raise ValueError(f"{path}: expected columns {','.join(columns)}, got {reader.fieldnames}")
-            out = {}
+            if reader.fieldnames is None or tuple(reader.fieldnames) != tuple(columns):
+                raise error(f"{path}: expected columns {','.join(columns)}, got {reader.fieldnames}")
             for line, row in enumerate(reader, start=2):
                 if None in row or None in row.values():  # too many or too few fields
-                    raise ValueError(f"{path}:{line}: expected {len(columns)} fields")
+                    raise error(f"{path}:{line}: expected {len(columns)} fields")
                 try:
-                    values = (float(row["fopid"]), float(row["iopid"]))
+                    numbers = tuple(float(row[c]) for c in columns[-n_numeric:])
                 except (TypeError, ValueError):
-                    raise ValueError(f"{path}:{line}: fopid/iopid are not numbers: {row}") from None
-                out[(row["condition"], row["trajectory"], row["index"], row["signal"])] = values
+                    raise error(f"{path}:{line}: {', '.join(columns[-n_numeric:])} must be numbers: {row}") from None
+                rows.append((tuple(row[c] for c in columns[:-n_numeric]), numbers))
     except OSError as exc:
-        raise ValueError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    return out
+        raise error(f"{path}: cannot read: {exc.strerror or exc}") from None
+    return rows
 
 
 def paper_indexes(results: Mapping[tuple[str, str, str, str], tuple[float, float]],

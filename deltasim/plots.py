@@ -50,23 +50,11 @@ def plot_run(series: dict, out_dir: str | Path, stem: str, title: str = "") -> l
     ax.set_title(f"{title} tracking (cf. Fig. 10)")
     paths.append(_save(fig, out / f"{stem}_tracking.png"))
 
-    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(7, 6))
-    for i, name in enumerate("xyz"):
-        axes[i].plot(t, ref_p[:, i] - p[:, i], lw=0.8)
-        axes[i].set_ylabel(f"e_{name} [mm]")
-        axes[i].grid(alpha=0.3)
-    axes[-1].set_xlabel("t [s]")
-    axes[0].set_title(f"{title} spatial error (cf. Fig. 11)")
+    fig = _three_panels(t, ref_p - p, [f"e_{name} [mm]" for name in "xyz"], f"{title} spatial error (cf. Fig. 11)")
     paths.append(_save(fig, out / f"{stem}_spatial_error.png"))
 
-    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(7, 6))
     err = np.degrees(series["reference_alpha_rad"] - series["alpha_rad"])
-    for i in range(3):
-        axes[i].plot(t, err[:, i], lw=0.8)
-        axes[i].set_ylabel(f"e_α{i + 1} [deg]")
-        axes[i].grid(alpha=0.3)
-    axes[-1].set_xlabel("t [s]")
-    axes[0].set_title(f"{title} joint error (cf. Fig. 12)")
+    fig = _three_panels(t, err, [f"e_α{i + 1} [deg]" for i in range(3)], f"{title} joint error (cf. Fig. 12)")
     paths.append(_save(fig, out / f"{stem}_joint_error.png"))
 
     fig, axes = plt.subplots(3, 1, sharex=True, figsize=(7, 6))
@@ -81,6 +69,18 @@ def plot_run(series: dict, out_dir: str | Path, stem: str, title: str = "") -> l
     axes[0].set_title(f"{title} joint torque, positive lifting (cf. Fig. 13)")
     paths.append(_save(fig, out / f"{stem}_torque.png"))
     return paths
+
+
+def _three_panels(t, values, ylabels, title):
+    """One panel per column of `values` (N, 3) against time."""
+    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(7, 6))
+    for i in range(3):
+        axes[i].plot(t, values[:, i], lw=0.8)
+        axes[i].set_ylabel(ylabels[i])
+        axes[i].grid(alpha=0.3)
+    axes[-1].set_xlabel("t [s]")
+    axes[0].set_title(title)
+    return fig
 
 
 def _save(fig, path: Path) -> Path:

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from deltasim.config import dataclass_kwargs
 from deltasim.errors import ConfigError
 
 CONDITIONS = ("nominal", "disturbance", "payload", "noise")
@@ -98,8 +99,5 @@ class Scenario:
 
     @classmethod
     def from_dict(cls, data: dict) -> "Scenario":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ConfigError(f"scenario: unknown field(s) {unknown}; valid: {sorted(names)}")
-        return cls(**data)
+        """Build from `to_dict` output; unknown keys are an error that names them."""
+        return cls(**dataclass_kwargs(cls, data, "scenario", ConfigError))

@@ -43,6 +43,7 @@ from deltasim.control.fractional import (
     fractional_operator_ss,
 )
 from deltasim.control.gains import FOPIDGains
+from deltasim.control.pid import LinearOuterLoop
 
 __all__ = ["FOPIDController", "DERIVATIVE_INPUTS"]
 
@@ -50,7 +51,7 @@ DERIVATIVE_INPUTS = ("rate", "error")
 """Valid values of ``derivative_input``: which signal the D^μ term acts on."""
 
 
-class FOPIDController:
+class FOPIDController(LinearOuterLoop):
     """FOPID outer loop (eq. 35) for three CTC-linearised joints at a fixed control period.
 
     Parameters
@@ -113,23 +114,3 @@ class FOPIDController:
             derivative = fractional_operator_ss(gains.mu - 1.0, dt_s, operator_spec).with_input(1, 2)
         self.system = proportional.parallel(integral).parallel(derivative.scaled(gains.kd))
         self._bank = StateSpaceBank(self.system, n_joints)
-
-    def reset(self) -> None:
-        """Clear all filter and integrator states (start of a run)."""
-        self._bank.reset()
-
-    def acceleration(
-        self, error_rad: np.ndarray, error_rate_rad_s: np.ndarray, alpha_ddot_ref_rad_s2: np.ndarray
-    ) -> np.ndarray:
-        """Outer-loop acceleration a (rad/s², eq. 35) for one control period.
-
-        Parameters
-        ----------
-        error_rad : (n_joints,) array
-            q̃ = q - q_d.
-        error_rate_rad_s : (n_joints,) array
-            q̃̇ = q̇ - q̇_d (measured; used by ``derivative_input="rate"`` or μ ≥ 1).
-        alpha_ddot_ref_rad_s2 : (n_joints,) array
-            q̈_d.
-        """
-        return alpha_ddot_ref_rad_s2 - self._bank.step(error_rad, error_rate_rad_s)

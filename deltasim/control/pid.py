@@ -21,10 +21,38 @@ import numpy as np
 from deltasim.control.fractional import DiscreteStateSpace, StateSpaceBank, integrator_ss
 from deltasim.control.gains import IOPIDGains
 
-__all__ = ["IOPIDController"]
+__all__ = ["IOPIDController", "LinearOuterLoop"]
 
 
-class IOPIDController:
+class LinearOuterLoop:
+    """Common part of the IOPID and the FOPID: a discrete LTI system (q̃, q̃̇) → feedback, run for
+    every joint by a :class:`~deltasim.control.fractional.StateSpaceBank` (`self._bank`)."""
+
+    dt_s: float
+    _bank: StateSpaceBank
+
+    def reset(self) -> None:
+        """Clear all filter and integrator states (start of a run)."""
+        self._bank.reset()
+
+    def acceleration(
+        self, error_rad: np.ndarray, error_rate_rad_s: np.ndarray, alpha_ddot_ref_rad_s2: np.ndarray
+    ) -> np.ndarray:
+        """Outer-loop acceleration a = q̈_d − feedback (rad/s², eq. 28 / 35) for one control period.
+
+        Parameters
+        ----------
+        error_rad : (n_joints,) array
+            q̃ = q - q_d.
+        error_rate_rad_s : (n_joints,) array
+            q̃̇ = q̇ - q̇_d (measured).
+        alpha_ddot_ref_rad_s2 : (n_joints,) array
+            q̈_d.
+        """
+        return alpha_ddot_ref_rad_s2 - self._bank.step(error_rad, error_rate_rad_s)
+
+
+class IOPIDController(LinearOuterLoop):
     """IOPID outer loop (eq. 28) for three CTC-linearised joints at a fixed control period.
 
     Parameters
@@ -52,23 +80,3 @@ class IOPIDController:
         derivative = DiscreteStateSpace.gain(gains.kd, dt_s).with_input(1, 2)
         self.system = proportional.parallel(integral).parallel(derivative)
         self._bank = StateSpaceBank(self.system, n_joints)
-
-    def reset(self) -> None:
-        """Clear the integral (start of a run)."""
-        self._bank.reset()
-
-    def acceleration(
-        self, error_rad: np.ndarray, error_rate_rad_s: np.ndarray, alpha_ddot_ref_rad_s2: np.ndarray
-    ) -> np.ndarray:
-        """Outer-loop acceleration a (rad/s², eq. 28) for one control period.
-
-        Parameters
-        ----------
-        error_rad : (n_joints,) array
-            q̃ = q - q_d.
-        error_rate_rad_s : (n_joints,) array
-            q̃̇ = q̇ - q̇_d (measured).
-        alpha_ddot_ref_rad_s2 : (n_joints,) array
-            q̈_d.
-        """
-        return alpha_ddot_ref_rad_s2 - self._bank.step(error_rad, error_rate_rad_s)
