@@ -23,7 +23,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
 from deltasim.geometry import GRAVITY_M_S2, DeltaGeometry
 from deltasim.kinematics import DeltaKinematics, home_position_m
@@ -51,7 +50,7 @@ class MassProperties:
     inertia_kgm2: tuple[float, float, float, float, float, float]  # ixx iyy izz ixy ixz iyz about the COM
 
 
-def _mass_properties(mesh: trimesh.Trimesh, mass_kg: float) -> MassProperties:
+def _mass_properties(mesh, mass_kg: float) -> MassProperties:
     if not mesh.is_watertight:
         raise ValueError("mesh is not watertight; its volume integrals would be wrong")
     mesh.density = mass_kg / mesh.volume
@@ -63,12 +62,19 @@ def _mass_properties(mesh: trimesh.Trimesh, mass_kg: float) -> MassProperties:
     )
 
 
-def _box(extents, centre) -> trimesh.Trimesh:
-    return trimesh.creation.box(extents=extents, transform=trimesh.transformations.translation_matrix(centre))
+def _trimesh():
+    """trimesh, imported on first use: only building the model needs it (it costs 0.5 s)."""
+    import trimesh
+
+    return trimesh
+
+
+def _box(extents, centre):
+    return _trimesh().creation.box(extents=extents, transform=_trimesh().transformations.translation_matrix(centre))
 
 
 # -- link meshes (each in its body frame) ------------------------------------------------------
-def arm_mesh(g: DeltaGeometry) -> trimesh.Trimesh:
+def arm_mesh(g: DeltaGeometry) -> "trimesh.Trimesh":
     """Arm in its body frame: x from the shoulder axis to the elbow, y along the hinge axis, z down.
 
     A beam of section ``arm_section_m`` from the shoulder to the elbow bar, and the elbow bar that
@@ -78,31 +84,31 @@ def arm_mesh(g: DeltaGeometry) -> trimesh.Trimesh:
     half_bar = 0.5 * width
     beam = _box((g.arm_length_m - half_bar, width, thick), ((g.arm_length_m - half_bar) / 2, 0, 0))
     bar = _box((2 * half_bar, g.parallelogram_width_m + 2 * half_bar, thick), (g.arm_length_m, 0, 0))
-    return trimesh.util.concatenate([beam, bar])
+    return _trimesh().util.concatenate([beam, bar])
 
 
-def rod_mesh(g: DeltaGeometry) -> trimesh.Trimesh:
+def rod_mesh(g: DeltaGeometry) -> "trimesh.Trimesh":
     """Forearm rod in its body frame: a solid cylinder from the top ball (origin) down +z to L_b."""
-    rod = trimesh.creation.cylinder(radius=g.rod_radius_m, height=g.forearm_length_m, sections=24)
+    rod = _trimesh().creation.cylinder(radius=g.rod_radius_m, height=g.forearm_length_m, sections=24)
     rod.apply_translation((0, 0, g.forearm_length_m / 2))
     return rod
 
 
-def platform_mesh(g: DeltaGeometry) -> trimesh.Trimesh:
+def platform_mesh(g: DeltaGeometry) -> "trimesh.Trimesh":
     """Mobile platform: a disk through the six rod attachment points, thickness along z."""
     reach = math.hypot(g.platform_radius_m, g.parallelogram_width_m / 2)
-    disk = trimesh.creation.cylinder(radius=reach + 0.015, height=g.platform_thickness_m, sections=48)
+    disk = _trimesh().creation.cylinder(radius=reach + 0.015, height=g.platform_thickness_m, sections=48)
     return disk
 
 
-def base_mesh(g: DeltaGeometry) -> trimesh.Trimesh:
+def base_mesh(g: DeltaGeometry) -> "trimesh.Trimesh":
     """Fixed base plate above the shoulders (visual only; the base is welded to the world)."""
-    plate = trimesh.creation.cylinder(radius=g.base_radius_m + 0.06, height=0.015, sections=48)
+    plate = _trimesh().creation.cylinder(radius=g.base_radius_m + 0.06, height=0.015, sections=48)
     plate.apply_translation((0, 0, -0.04))
     return plate
 
 
-def link_meshes(g: DeltaGeometry) -> dict[str, trimesh.Trimesh]:
+def link_meshes(g: DeltaGeometry) -> dict[str, "trimesh.Trimesh"]:
     """All link meshes by asset name."""
     return {"base": base_mesh(g), "arm": arm_mesh(g), "rod": rod_mesh(g), "platform": platform_mesh(g)}
 

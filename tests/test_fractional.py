@@ -125,3 +125,17 @@ def test_spec_validation():
         OustaloupSpec(band_lo_rad_s=10.0, band_hi_rad_s=1.0)
     with pytest.raises(ValueError, match="order"):
         OustaloupSpec(order=0)
+
+
+def test_bilinear_zpk_equals_scipy():
+    # the hand-written Tustin map against scipy.signal's, on an Oustaloup zpk (tolerance 1e-12 relative)
+    from scipy import signal
+
+    from deltasim.control.fractional import OustaloupSpec, bilinear_zpk, oustaloup_zpk
+
+    z, p, k = oustaloup_zpk(0.88, OustaloupSpec())
+    ours = bilinear_zpk(z, p, k, 1000.0)
+    ref = signal.bilinear_zpk(z, p, k, 1000.0)
+    np.testing.assert_allclose(np.sort_complex(ours[0]), np.sort_complex(ref[0]), rtol=1e-12)
+    np.testing.assert_allclose(np.sort_complex(ours[1]), np.sort_complex(ref[1]), rtol=1e-12)
+    assert ours[2] == pytest.approx(np.real(ref[2]), rel=1e-12)

@@ -38,7 +38,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import signal as sps
 from scipy.special import gamma
 
 __all__ = [
@@ -213,9 +212,25 @@ class DiscreteStateSpace:
         return y
 
 
+def bilinear_zpk(zeros: np.ndarray, poles: np.ndarray, gain: float, fs_hz: float):
+    """Tustin map s = 2 fs (z − 1)/(z + 1) of a continuous zpk with as many zeros as poles.
+
+    The textbook formula of `scipy.signal.bilinear_zpk` (tests check it against scipy), written
+    out because importing `scipy.signal` costs about a second per process.
+    """
+    zeros, poles = np.asarray(zeros, complex), np.asarray(poles, complex)
+    if zeros.size != poles.size:
+        raise ValueError("bilinear_zpk needs a proper zpk with as many zeros as poles")
+    fs2 = 2.0 * fs_hz
+    zd = (fs2 + zeros) / (fs2 - zeros)
+    pd = (fs2 + poles) / (fs2 - poles)
+    kd = gain * np.real(np.prod(fs2 - zeros) / np.prod(fs2 - poles))
+    return zd, pd, kd
+
+
 def _tustin_sections(zeros: np.ndarray, poles: np.ndarray, gain: float, dt_s: float) -> DiscreteStateSpace:
     """Cascade of first-order discrete sections for a continuous zpk with real poles and zeros."""
-    zd, pd, kd = sps.bilinear_zpk(zeros, poles, gain, 1.0 / dt_s)
+    zd, pd, kd = bilinear_zpk(zeros, poles, gain, 1.0 / dt_s)
     system = DiscreteStateSpace.gain(float(np.real(kd)), dt_s)
     for zero, pole in zip(np.real(zd), np.real(pd)):
         # (z - zero)/(z - pole) = 1 + (pole - zero)/(z - pole)
