@@ -170,14 +170,16 @@ class DeltaKinematics:
 
     def joint_acceleration(self, position_m, alpha_rad, velocity_m_s, alpha_dot_rad_s, acceleration_m_s2) -> np.ndarray:
         """α̈ (rad/s²) from the platform's p, ṗ, p̈: α̈ = J p̈ + J̇ ṗ."""
-        jdot = self.jacobian_dot(position_m, alpha_rad, velocity_m_s, alpha_dot_rad_s)
-        j = self.jacobian(position_m, alpha_rad)
+        j, jdot = self._jacobian_and_derivative(position_m, alpha_rad, velocity_m_s, alpha_dot_rad_s)
         pd = np.asarray(velocity_m_s, float)
         pdd = np.asarray(acceleration_m_s2, float)
         return np.einsum("...ij,...j->...i", j, pdd) + np.einsum("...ij,...j->...i", jdot, pd)
 
     def jacobian_dot(self, position_m, alpha_rad, velocity_m_s, alpha_dot_rad_s) -> np.ndarray:
         """dJ/dt (rad/(m·s)), shape (..., 3, 3), from J = B⁻¹A: J̇ = B⁻¹(Ȧ - Ḃ J)."""
+        return self._jacobian_and_derivative(position_m, alpha_rad, velocity_m_s, alpha_dot_rad_s)[1]
+
+    def _jacobian_and_derivative(self, position_m, alpha_rad, velocity_m_s, alpha_dot_rad_s):
         p = np.asarray(position_m, float)
         alpha = np.asarray(alpha_rad, float)
         pd = np.asarray(velocity_m_s, float)
@@ -187,7 +189,7 @@ class DeltaKinematics:
         a_dot = pd[..., None, :] - dc * ad[..., :, None]
         b_dot = np.sum(a_dot * dc, axis=-1) + np.sum(a * ddc, axis=-1) * ad
         j = a / b[..., :, None]
-        return (a_dot - b_dot[..., :, None] * j) / b[..., :, None]
+        return j, (a_dot - b_dot[..., :, None] * j) / b[..., :, None]
 
     def condition_number(self, position_m, alpha_rad=None) -> np.ndarray:
         """2-norm condition number of J at p (computed from IK if α is not given)."""

@@ -26,20 +26,27 @@ import numpy as np
 
 
 def raw_physics(payload_kg: float, steps: int) -> float:
-    """Seconds per mj_step of the model held at home by its static torque."""
+    """Seconds per mj_step of the model held by its static torque near home.
+
+    The constant-torque equilibrium is unstable (the robot drifts away after a few seconds), so
+    the robot is put back at home every 500 steps (0.5 s, drift < 0.01 mm) outside the timing;
+    the states are then like those of a tracking run (loops closed, one Newton iteration).
+    """
     from deltasim.plant import DeltaPlant
 
     plant = DeltaPlant(payload_kg=payload_kg)
     hold = plant.holding_torque_nm(np.array([0.0, 0.0, 0.36]))
-    plant.reset()
     m, d = plant.model, plant.data
-    d.ctrl[:] = hold
-    for _ in range(200):  # warm-up
-        mujoco.mj_step(m, d)
-    start = time.perf_counter()
-    for _ in range(steps):
-        mujoco.mj_step(m, d)
-    return (time.perf_counter() - start) / steps
+    elapsed, done = 0.0, 0
+    while done < steps:
+        plant.reset()
+        d.ctrl[:] = hold
+        start = time.perf_counter()
+        for _ in range(500):
+            mujoco.mj_step(m, d)
+        elapsed += time.perf_counter() - start
+        done += 500
+    return elapsed / done
 
 
 def closed_loop(traj: str, ctrl: str, log: bool, repeat: int) -> tuple[float, float, int, float]:
