@@ -115,8 +115,9 @@ def test_paper_specs_are_reported_infeasible(paper_result):
     assert any("phase slope (40)" in reason for reason in r.reasons)
     # No flat-phase design with positive gains regulates (the reason (40) is a penalty).
     assert r.flat_phase_candidates > 100 and r.flat_phase_regulating_count == 0
-    # The phase margin stays below the 90 mu_max bound; crossover at 38.86 rad/s within 0.1 %.
-    assert 60.0 < r.evaluation.phase_margin_deg < 90.0
+    # The phase margin stays below the 90 mu_max bound, and reaches the best value found by a
+    # dense search (82.38 deg with 12+ starts; tolerance 0.5 deg); crossover within 0.1 %.
+    assert 81.9 < r.evaluation.phase_margin_deg < 90.0
     assert r.evaluation.crossover_rad_s == pytest.approx(38.86, rel=1e-3)
 
 
@@ -219,3 +220,10 @@ def test_cli_write_and_bad_source(tmp_path, capsys):
         run_tune(_args("--evaluate", str(tmp_path / "missing.json")))
     with pytest.raises(ConfigError, match="omega_s < omega_c < omega_t"):
         run_tune(_args("--omega-t-rad-s", "10"))
+
+
+def test_widening_mu_max_never_gives_a_worse_margin(paper_result):
+    # the mu <= 1.5 search holds the mu <= 1 grid, so its optimum can only be as good or better
+    # (tolerance 0.05 deg for SLSQP's convergence)
+    wider = tune_fopid(FOPIDSpecs(), mu_max=1.5)
+    assert wider.evaluation.phase_margin_deg >= paper_result.evaluation.phase_margin_deg - 0.05

@@ -531,6 +531,17 @@ class TuningResult:
     flat_phase_candidates: int = 0
 
 
+def _positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {value}")
+    return value
+
+
 def tune_fopid(
     specs: FOPIDSpecs = FOPIDSpecs(),
     mu_max: float = 1.0,
@@ -538,7 +549,7 @@ def tune_fopid(
     mu_min: float = 0.1,
     gain_floor: float = 1e-3,
     slope_weight_deg_per_rad_s: float = 0.1,
-    n_starts: int = 6,
+    n_starts: int = 10,
     grid_points: int = 7,
     maxiter: int = 100,
     dt_s: float = 0.001,
@@ -576,6 +587,8 @@ def tune_fopid(
     ConfigError
         Bad bounds. TuningError: no grid point meets the hard constraints.
     """
+    if int(n_starts) < 1:
+        raise ConfigError(f"need at least one SLSQP start, got n_starts={n_starts}")
     if not (0.0 < mu_min < mu_max < 2.0):
         raise ConfigError(f"need 0 < mu_min < mu_max < 2, got mu_min={mu_min}, mu_max={mu_max}")
     if not (0.0 < lam_bounds[0] < lam_bounds[1] < 2.0):
@@ -629,8 +642,14 @@ def tune_fopid(
         return decode(x)[1]
 
     # Deterministic global stage: a grid over the box, keep the feasible points.
-    axes = [np.linspace(lo, hi, grid_points) for lo, hi in bounds[:3]] + [
-        np.array([0.0, 0.05, 0.1, 0.2, 0.5, 1.0])
+    # The μ and pm axes also hold the grid of the μ ≤ 1 problem, so that widening mu_max only
+    # adds candidates (the result can only improve).
+    pm_lo = bounds[2][0]
+    axes = [
+        np.linspace(*lam_bounds, grid_points),
+        np.unique(np.concatenate([np.linspace(mu_min, mu_max, grid_points), np.linspace(mu_min, min(mu_max, 1.0), grid_points)])),
+        np.unique(np.concatenate([np.linspace(pm_lo, bounds[2][1], grid_points), np.linspace(pm_lo, min(bounds[2][1], 1.0), grid_points)])),
+        np.array([0.0, 0.05, 0.1, 0.2, 0.5, 1.0]),
     ]
     candidates = []
     for lam in axes[0]:
@@ -657,9 +676,15 @@ def tune_fopid(
             "no grid point meets the crossover, |T|, |S| and ISE constraints together; "
             f"try a larger --ise-max-s (now {ise_limit:.4g} s) or wider bounds"
         )
+    # Diverse starts: the best feasible point of each (λ, μ) cell first, so that SLSQP explores
+    # different basins instead of polishing one (the cost alone ranks neighbours together).
     candidates.sort(key=lambda c: (c[0], c[1]))
+    per_cell: dict[tuple[float, float], tuple] = {}
+    for c in candidates:
+        per_cell.setdefault((round(float(c[2][0]), 9), round(float(c[2][1]), 9)), c)
+    starts = sorted(per_cell.values(), key=lambda c: (c[0], c[1]))
     best = None
-    for _, _, x0 in candidates[:n_starts]:
+    for _, _, x0 in starts[:n_starts]:
         with np.errstate(all="ignore"):
             res = optimize.minimize(
                 objective, x0, method="SLSQP", bounds=bounds,
@@ -722,7 +747,7 @@ def _reasons(
             reasons.append(
                 f"phase margin {specs.phase_margin_deg:g} deg cannot be met with mu <= {mu_max:g}: "
                 f"angle C(jw) < 90*mu deg for every w when lam + mu <= 2, so pm < {90.0 * mu_max:g} deg "
-                f"(needs mu > {specs.phase_margin_deg / 90.0:.3f}); the optimiser found at most "
+                f"(needs mu > {specs.phase_margin_deg / 90.0:.3f}); the best the optimiser found is "
                 f"{gains_pm_max:.1f} deg"
             )
         elif c.equation == "(38)":
@@ -772,7 +797,7 @@ def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default 1.5 x that of the zeta=1 PD with the same crossover)")
     parser.add_argument("--mu-max", type=float, default=1.0,
                         help="upper bound on mu (default 1; pm = 100 deg needs mu > 1.11)")
-    parser.add_argument("--starts", type=int, default=6, help="number of SLSQP starts (best grid points)")
+    parser.add_argument("--starts", type=_positive_int, default=10, help="number of SLSQP starts (best grid points of distinct (lam, mu) cells; default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="kept for compatibility: the tuner is deterministic")
     parser.add_argument("--strict", action="store_true", help="fail (non-zero exit) if any spec is not met")
 
