@@ -40,7 +40,7 @@ from deltasim.errors import ConfigError, DeltaSimError, DivergenceError
 from deltasim.executors import Executor, SerialExecutor, default_jobs, make_executor
 from deltasim.metrics import flatten, read_numeric_csv
 from deltasim.scenarios import CONDITIONS, Scenario
-from deltasim.simulate import RunConfig, simulate, write_metrics
+from deltasim.simulate import RunConfig, route_mujoco_warnings_to_logging, simulate, write_failed_metrics, write_metrics
 from deltasim.trajectory import TRAJECTORY_NAMES, TrajectorySpec
 
 __all__ = [
@@ -207,6 +207,7 @@ def run_job(job: RunJob) -> RunOutcome:
     """
     config = job.config
     started = time.perf_counter()
+    route_mujoco_warnings_to_logging()
     identity = dict(run_name=config.run_name, condition=config.scenario.condition,
                     trajectory=config.trajectory.name, controller=config.controller)
     try:
@@ -231,14 +232,8 @@ def run_job(job: RunJob) -> RunOutcome:
 
 
 def _write_failed_metrics(job: RunJob, status: RunStatus, reason: str) -> None:
-    config = job.config
-    document = {
-        "run": config.run_name, "trajectory": config.trajectory.name, "controller": config.controller,
-        "condition": config.scenario.condition, "seed": config.seed, "complete": False,
-        "status": status.value, "reason": reason, "indexes": {},
-    }
     try:
-        job.metrics_path.write_text(json.dumps(document, indent=2, sort_keys=True) + "\n")
+        write_failed_metrics(job.config, job.metrics_path, status.value, reason)
     except OSError:
         pass  # the outcome still carries the reason
 
@@ -385,7 +380,7 @@ def progress_printer(stream=None, started: float | None = None) -> Callable[[Run
 # -- command line --------------------------------------------------------------------------------
 def add_parser(sub) -> None:
     """Register ``deltasim batch`` on the CLI's subparsers."""
-    from deltasim.cli import add_scenario_arguments
+    from deltasim.cli import add_scenario_arguments, seed_type
 
     p = sub.add_parser(
         "batch", help="run the robustness batch (trajectories x controllers x conditions) and write results.csv and report.md",
@@ -397,7 +392,7 @@ def add_parser(sub) -> None:
     p.add_argument("--ctrl", nargs="+", choices=CONTROLLERS, default=list(CONTROLLERS), help="controllers (default: %(default)s)")
     p.add_argument("--condition", nargs="+", choices=CONDITIONS, default=list(CONDITIONS), help="test conditions of Section 5 (default: all)")
     p.add_argument("--jobs", type=int, default=default_jobs(), metavar="N", help="worker processes; 1 runs in this process (default: %(default)s, the CPUs available)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the sensor-noise generator, the same for every run (default %(default)s)")
+    p.add_argument("--seed", type=seed_type, default=0, help="seed of the sensor-noise generator, the same for every run (default %(default)s)")
     p.add_argument("--out", type=Path, default=Path("runs") / "batch", help="output folder (default %(default)s)")
     p.add_argument("--gains", default="paper", help="paper (Table 4), tuned, or a gains JSON file (default %(default)s)")
     p.add_argument("--model", default="authors", help="CTC parameters: authors (their θ) or an identified parameter file (default %(default)s)")
@@ -410,7 +405,7 @@ def add_parser(sub) -> None:
 
 def cmd_batch(args) -> int:
     """Handler of ``deltasim batch``: returns 0, or `EXIT_RUN_FAILED` if any run failed."""
-    from deltasim.cli import scenario_from_args
+    from deltasim.cli import output_folder, scenario_from_args
     from deltasim.kinematics import DeltaKinematics
     from deltasim.geometry import PAPER_GEOMETRY
     from deltasim.trajectory import resolve_trajectory
@@ -421,7 +416,11 @@ def cmd_batch(args) -> int:
         trajectories, args.ctrl, args.condition, scenario=scenario_from_args(args, "nominal"), seed=args.seed,
         gains_source=args.gains, parameters_source=args.model, fopid_derivative=args.fopid_derivative,
     )
-    with make_executor(args.jobs) as executor:
+    if args.jobs < 1:
+        raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
+    output_folder(args.out)
+    # More workers than runs would only start idle processes.
+    with make_executor(min(args.jobs, len(configs))) as executor:
         return _run_cli_batch(args, configs, executor)
 
 

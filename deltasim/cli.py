@@ -1,8 +1,9 @@
 """Command-line front end: `deltasim run | tune | model | identify | batch | replay`.
 
-Every user error (bad trajectory, gains, file, log...) is reported as one line on stderr with a
-non-zero exit status; no traceback. Exit codes: 0 ok, 2 usage or input error, 3 the run diverged
-(its log is kept and marked incomplete), 130 interrupted.
+Every user error (bad option, trajectory, gains, file, log...) is reported as one line on stderr
+with a non-zero exit status; no traceback. Exit codes: 0 ok, 1 `replay --metrics` found a
+difference, 2 usage or input error, 3 a run diverged (its log is kept and marked incomplete),
+70 an internal error (a bug: one line, the traceback with DELTASIM_TRACEBACK=1), 130 interrupted.
 """
 
 from __future__ import annotations
@@ -13,7 +14,39 @@ from pathlib import Path
 
 import numpy as np
 
-EXIT_OK, EXIT_INPUT, EXIT_DIVERGED, EXIT_INTERRUPTED = 0, 2, 3, 130
+EXIT_OK, EXIT_INPUT, EXIT_DIVERGED, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 2, 3, 70, 130
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with one-line usage errors (the usage block is in --help)."""
+
+    def error(self, message: str):
+        print(f"{self.prog}: error: {message} (see '{self.prog} --help')", file=sys.stderr)
+        raise SystemExit(EXIT_INPUT)
+
+
+def seed_type(text: str) -> int:
+    """argparse type of --seed: a whole number in [0, 2**63)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}") from None
+    if not 0 <= value < 2**63:
+        raise argparse.ArgumentTypeError(f"expected a whole number in [0, 2**63), got {value}")
+    return value
+
+
+def output_folder(path: Path) -> Path:
+    """Create --out if needed; a one-line error if it is a file or cannot be created."""
+    from deltasim.errors import ConfigError
+
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"--out {path} exists and is not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {path}: cannot create the folder: {exc.strerror or exc}") from None
+    return path
 
 
 def _progress_printer(label: str, enabled: bool):
@@ -65,7 +98,7 @@ def _add_run(sub) -> None:
     p.add_argument("--gains", default="paper", help="paper (Table 4), tuned, or a gains JSON file (default %(default)s)")
     p.add_argument("--model", default="authors", help="CTC parameters: authors (their θ) or a file from `deltasim identify` (default %(default)s)")
     p.add_argument("--condition", choices=CONDITIONS, default="nominal", help="test condition of Section 5 (default %(default)s)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the sensor-noise generator (default %(default)s)")
+    p.add_argument("--seed", type=seed_type, default=0, help="seed of the sensor-noise generator (default %(default)s)")
     p.add_argument("--out", type=Path, default=Path("runs"), help="output folder (default %(default)s)")
     p.add_argument("--plot", action="store_true", help="also write Figs. 10-13 for the run as PNG")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -74,10 +107,11 @@ def _add_run(sub) -> None:
 
 
 def cmd_run(args) -> int:
+    from deltasim.errors import DivergenceError
     from deltasim.metrics import format_table, load_paper_results, paper_indexes
     from deltasim.plant import DeltaPlant
-    from deltasim.simulate import RunConfig, simulate, write_metrics
-    from deltasim.trajectory import resolve_trajectory
+    from deltasim.simulate import RunConfig, simulate, write_failed_metrics, write_metrics
+    from deltasim.trajectory import TRAJECTORY_NAMES, resolve_trajectory
 
     plant = DeltaPlant(payload_kg=args.payload_kg if args.condition == "payload" else 0.0)
     trajectory = resolve_trajectory(args.traj, plant.kinematics)
@@ -85,15 +119,18 @@ def cmd_run(args) -> int:
         trajectory=trajectory, controller=args.ctrl, gains_source=args.gains, parameters_source=args.model,
         scenario=scenario_from_args(args, args.condition), seed=args.seed, fopid_derivative=args.fopid_derivative,
     )
-    args.out.mkdir(parents=True, exist_ok=True)
+    output_folder(args.out)
     log_path = args.out / f"{config.run_name}.mcap"
-    result = simulate(config, log_path=log_path, progress=_progress_printer(config.run_name, not args.quiet and sys.stderr.isatty()), plant=plant)
-    metrics_path = write_metrics(result, args.out / f"{config.run_name}.metrics.json")
-    compare = None
+    metrics_path = args.out / f"{config.run_name}.metrics.json"
     try:
+        result = simulate(config, log_path=log_path, progress=_progress_printer(config.run_name, not args.quiet and sys.stderr.isatty()), plant=plant)
+    except DivergenceError as exc:
+        write_failed_metrics(config, metrics_path, "diverged", str(exc))
+        raise
+    write_metrics(result, metrics_path)
+    compare = None
+    if str(args.traj).upper() in TRAJECTORY_NAMES:  # only the paper's own trajectories have a column
         compare = paper_indexes(load_paper_results(), args.condition, trajectory.name, args.ctrl)
-    except (KeyError, ValueError, OSError):
-        pass  # a user trajectory has no paper column
     print(f"{config.run_name}: {trajectory.duration_s:.2f} s simulated in {result.wall_time_s:.2f} s "
           f"({trajectory.duration_s / result.wall_time_s:.0f}x real time)")
     print(format_table(result.indexes, compare=compare))
@@ -144,33 +181,27 @@ def _add_tune(sub) -> None:
 
 # -- entry point -------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="deltasim", description="MuJoCo co-simulation of the Angel & Viola (2018) delta robot study")
+    from deltasim import batch, identification, replay
+
+    parser = OneLineParser(prog="deltasim", description="MuJoCo co-simulation of the Angel & Viola (2018) delta robot study")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in (_add_run, _add_tune, _add_model):
         add(sub)
-    for name in ("identify", "batch", "replay"):
-        module = _optional_command(name)
-        if module is not None:
-            module.add_parser(sub)
+    # Commands that live in their own module register themselves.
+    for module in (identification, batch, replay):
+        module.add_parser(sub)
     return parser
 
 
-def _optional_command(name: str):
-    """Commands that live in their own module (`deltasim.<name>`) expose `add_parser(sub)`."""
-    import importlib
-
-    try:
-        module = importlib.import_module(f"deltasim.{ {'identify': 'identification', 'batch': 'batch', 'replay': 'replay'}[name] }")
-    except ModuleNotFoundError:
-        return None
-    return module if hasattr(module, "add_parser") else None
-
-
 def main(argv: list[str] | None = None) -> int:
+    import os
+
     from deltasim.errors import DeltaSimError, DivergenceError
+    from deltasim.simulate import route_mujoco_warnings_to_logging
 
     parser = build_parser()
     args = parser.parse_args(argv)
+    route_mujoco_warnings_to_logging()
     try:
         return int(args.handler(args) or 0)
     except DivergenceError as exc:
@@ -183,6 +214,12 @@ def main(argv: list[str] | None = None) -> int:
         message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         print(f"deltasim: error: {message}", file=sys.stderr)
         return EXIT_INPUT
+    except Exception as exc:  # a bug, not a user error: still one line unless asked for more
+        if os.environ.get("DELTASIM_TRACEBACK"):
+            raise
+        message = str(exc).splitlines()[0] if str(exc) else ""
+        print(f"deltasim: internal error: {type(exc).__name__}: {message} (DELTASIM_TRACEBACK=1 shows where)", file=sys.stderr)
+        return EXIT_INTERNAL
 
 
 if __name__ == "__main__":

@@ -89,8 +89,12 @@ class Scenario:
         """Noise added to the measured joint angles (rad), (n_steps, 3); zeros unless `noise`."""
         if self.condition != "noise":
             return np.zeros((n_steps, 3))
+        if self.noise_rate_hz * dt_s > 1.0 + 1e-9:
+            raise ConfigError(f"scenario: noise_rate_hz {self.noise_rate_hz:g} exceeds the control rate {1.0 / dt_s:g} Hz "
+                              "(the controller reads its sensors once per step)")
         rng = np.random.default_rng(seed)
-        hold = max(1, int(round(1.0 / (self.noise_rate_hz * dt_s))))
+        periods = 1.0 / (self.noise_rate_hz * dt_s)  # control steps per draw
+        hold = max(1, min(n_steps, int(round(periods)) if periods < n_steps else n_steps))
         draws = rng.uniform(-1.0, 1.0, size=(-(-n_steps // hold), 3)) * math.radians(self.noise_amplitude_deg)
         return np.repeat(draws, hold, axis=0)[:n_steps]
 

@@ -154,6 +154,7 @@ def run_metadata(config: RunConfig, gains, parameters: ParameterSet) -> dict:
     }
 
 
+@np.errstate(over="ignore", invalid="ignore")  # a diverging run's inf/NaN are caught by the block checks
 def simulate(
     config: RunConfig,
     log_path: str | Path | None = None,
@@ -331,6 +332,31 @@ def _first_failure(t_s, alpha, torque, closure_mm, physics_reset: bool):
     if physics_reset and not candidates:
         candidates.append((0, f"MuJoCo reset the simulation (bad acceleration) near t = {t_s[0]:.3f} s"))
     return min(candidates) if candidates else None
+
+
+def write_failed_metrics(config: RunConfig, path: str | Path, status: str, reason: str) -> Path:
+    """`<run>.metrics.json` of a run that did not complete: no indexes, ``"complete": false``, why.
+
+    Written in place of `write_metrics` so that no stale file of an earlier run stays beside the log.
+    """
+    path = Path(path)
+    document = {
+        "run": config.run_name, "trajectory": config.trajectory.name, "controller": config.controller,
+        "condition": config.scenario.condition, "seed": config.seed, "complete": False,
+        "status": status, "reason": reason, "indexes": {},
+    }
+    path.write_text(json.dumps(document, indent=2, sort_keys=True) + "\n")
+    return path
+
+
+def route_mujoco_warnings_to_logging() -> None:
+    """Send MuJoCo's warning text to the `deltasim.mujoco` logger (debug level) instead of stdout
+    and ``MUJOCO_LOG.TXT``: the loop detects instabilities itself and reports them as
+    `DivergenceError`. Process-wide; the CLI and the batch workers call it."""
+    import logging
+
+    logger = logging.getLogger("deltasim.mujoco")
+    mujoco.set_mju_user_warning(lambda message: logger.debug("MuJoCo: %s", message))
 
 
 def write_metrics(result: RunResult, path: str | Path) -> Path:

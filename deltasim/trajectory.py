@@ -58,6 +58,8 @@ sample while our clock (and the simulation) starts at t = 0 with the platform at
 
 MIN_SEGMENT_LENGTH_M = 1e-6
 """Consecutive waypoints closer than this are a zero-length segment (an error)."""
+MAX_DURATION_S = 3600.0
+"""Longest trajectory simulated (1 h: 3.6 million control steps, about 1 GB of reference arrays)."""
 WORKSPACE_CHECK_SPACING_M = 0.001
 """Spacing of the points at which every segment is checked against the workspace."""
 
@@ -366,6 +368,9 @@ def load_trajectory(path: str | Path, kinematics: DeltaKinematics | None = None)
         spec = trajectory_from_dict(data, default_name=path.stem)
     except TrajectoryError as exc:
         raise TrajectoryError(f"{path}: {exc}") from None
+    if spec.name.upper() in TRAJECTORY_NAMES:
+        # Logs, metrics and the paper comparison are keyed by the name: a file must not pose as T1-T3.
+        raise TrajectoryError(f"{path}: the name {spec.name!r} is reserved for the paper's trajectory; rename it")
     if kinematics is not None:
         validate(spec, kinematics)
     return spec
@@ -477,6 +482,11 @@ def joint_reference(
         duration_s = spec.duration_s
     if not (_is_number(duration_s) and duration_s >= 0):
         raise TrajectoryError(f"duration_s must be a number >= 0, got {duration_s!r}")
+    if duration_s > MAX_DURATION_S:
+        raise TrajectoryError(
+            f"trajectory {spec.name!r} lasts {duration_s:.4g} s; deltasim simulates at most {MAX_DURATION_S:g} s "
+            "(check its speed_mm_s, dwell_s and start_time_s)"
+        )
     validate(spec, kinematics)
     # Tolerance so that a duration that is a whole number of steps does not gain an extra sample.
     n = int(math.ceil(duration_s / dt_s - 1e-9))

@@ -121,6 +121,10 @@ def _gains_from_dict(controller: str, entry: Any, origin: str) -> Gains:
             + (f"; missing {', '.join(missing)}" if missing else "")
             + (f"; unexpected {', '.join(extra)}" if extra else "")
         )
+    bad = [f for f in fields if isinstance(entry[f], bool) or not isinstance(entry[f], (int, float))]
+    if bad:
+        raise ConfigError(f"{origin}: '{controller}' gain(s) {', '.join(bad)} must be numbers, got "
+                          + ", ".join(f"{f}={entry[f]!r}" for f in bad))
     return cls(**{f: float(entry[f]) for f in fields})
 
 
