@@ -65,9 +65,14 @@ _VISUAL_GROUP_MAX = 2  # MuJoCo geom groups 0-2 are visible by default; the mode
 _ZERO_DURATION = {"sec": 0, "nsec": 0}  # lifetime 0: the entity stays until replaced
 
 
-@lru_cache(maxsize=None)
 def foxglove_schema(name: str) -> dict:
-    """Foxglove's published JSON schema `name` (e.g. ``"foxglove.SceneUpdate"``), from data/foxglove."""
+    """Foxglove's published JSON schema `name` (e.g. ``"foxglove.SceneUpdate"``), from data/foxglove
+    (a fresh dict each call: callers may change it)."""
+    return json.loads(_schema_text(name))
+
+
+@lru_cache(maxsize=None)
+def _schema_text(name: str) -> str:
     short = name.removeprefix("foxglove.")
     path = FOXGLOVE_SCHEMA_DIR / f"{short}.json"
     try:
@@ -76,7 +81,7 @@ def foxglove_schema(name: str) -> dict:
         raise FileNotFoundError(f"Foxglove schema {name!r} not readable at {path}: {exc}") from None
     if schema.get("title") != name:
         raise ValueError(f"{path} holds schema {schema.get('title')!r}, not {name!r}")
-    return schema
+    return json.dumps(schema)
 
 
 def _stamp(time_s: float) -> dict:

@@ -214,12 +214,18 @@ def load_identification_data(path: str | Path, filter: DifferentiationFilter = D
     from deltasim.logs import read_run
 
     path = Path(path)
+    if path.is_dir():
+        raise LogError(f"{path} is a folder, not a log file")
     if not path.is_file():
         raise LogError(f"{path}: no such log file")
     try:
         log = read_run(path)
     except LogError as exc:
         raise LogError(f"{exc} (identification needs /state joint and platform positions and /control torques)") from None
+    if not log.complete:
+        import sys
+
+        print(f"deltasim: note: {path} is incomplete ({log.reason}); identifying from the {len(log)} steps it holds", file=sys.stderr)
     return identification_data(log, filter, n_parameters)
 
 
@@ -554,12 +560,15 @@ def format_estimates(result: IdentificationResult, geometry: DeltaGeometry = PAP
 
 def format_nrmse(result: IdentificationResult) -> str:
     """NRMSE per joint for the identification and validation logs, beside the paper's Table 3."""
-    rows = [("identification", result.identification_trajectory, result.nrmse_identification, PAPER_TABLE3["T1"])]
+    rows = [("identification", result.identification_trajectory, result.nrmse_identification)]
     if result.nrmse_validation is not None:
-        rows.append(("validation", result.validation_trajectory, result.nrmse_validation, PAPER_TABLE3["T2"]))
-    lines = [f"{'NRMSE (eq. 22)':<16} {'traj':<5} {'alpha1':>8} {'alpha2':>8} {'alpha3':>8}   paper Table 3 (T1 / T2)"]
-    for label, traj, vals, paper in rows:
-        lines.append(f"{label:<16} {traj or '?':<5} {vals[0]:8.4f} {vals[1]:8.4f} {vals[2]:8.4f}   {paper[0]:.3f} {paper[1]:.3f} {paper[2]:.3f}")
+        rows.append(("validation", result.validation_trajectory, result.nrmse_validation))
+    lines = [f"{'NRMSE (eq. 22)':<16} {'traj':<5} {'alpha1':>8} {'alpha2':>8} {'alpha3':>8}   paper Table 3 (same trajectory)"]
+    for label, traj, vals in rows:
+        # Table 3 has T1 and T2 only; other trajectories have no paper value to set beside.
+        paper = PAPER_TABLE3.get(traj or "")
+        beside = f"{paper[0]:.3f} {paper[1]:.3f} {paper[2]:.3f}" if paper else "—"
+        lines.append(f"{label:<16} {traj or '?':<5} {vals[0]:8.4f} {vals[1]:8.4f} {vals[2]:8.4f}   {beside}")
     return "\n".join(lines)
 
 

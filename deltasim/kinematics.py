@@ -88,7 +88,7 @@ class DeltaKinematics:
         if p.shape[-1:] != (3,):
             raise ValueError(f"position must have shape (..., 3), got {p.shape}")
         if not np.all(np.isfinite(p)):
-            raise WorkspaceError(f"position {_fmt_mm(p)} is not finite")
+            raise WorkspaceError(f"position {format_mm(p)} is not finite")
         x, y, z = p[..., 0:1], p[..., 1:2], p[..., 2:3]
         xr = x * self._cos_phi + y * self._sin_phi
         yt = -x * self._sin_phi + y * self._cos_phi
@@ -113,7 +113,7 @@ class DeltaKinematics:
             if ratio[tuple(bad)] > 0 or np.linalg.norm(point) > self._lb
             else "too close to the shoulder: arm and forearm cannot fold onto it"
         )
-        raise WorkspaceError(f"point {_fmt_mm(point)} is outside the workspace: chain {chain + 1} cannot reach it ({why})")
+        raise WorkspaceError(f"point {format_mm(point)} is outside the workspace: chain {chain + 1} cannot reach it ({why})")
 
     # -- forward kinematics (Section 2.3) --------------------------------------------------------
     def forward(self, alpha_rad: np.ndarray) -> np.ndarray:
@@ -204,18 +204,19 @@ class DeltaKinematics:
         if np.any(p[..., 2] <= 0.0):
             index = np.argwhere(p[..., 2] <= 0.0)[0]
             point = p[tuple(index)] if p.ndim > 1 else p
-            raise WorkspaceError(f"point {_fmt_mm(point)} is outside the workspace: it is not below the base plane (z must be > 0, along gravity)")
+            raise WorkspaceError(f"point {format_mm(point)} is outside the workspace: it is not below the base plane (z must be > 0, along gravity)")
         cond = np.atleast_1d(self.condition_number(p, alpha_rad))
         if np.any(~(cond <= self.max_condition)):
             k = int(np.argmax(np.where(np.isfinite(cond), cond, np.inf)))
             point = p.reshape(-1, 3)[k]
             raise WorkspaceError(
-                f"point {_fmt_mm(point)} is too close to a singularity: Jacobian condition number "
+                f"point {format_mm(point)} is too close to a singularity: Jacobian condition number "
                 f"{cond.reshape(-1)[k]:.3g} exceeds {self.max_condition:g}"
             )
 
 
-def _fmt_mm(p: np.ndarray) -> str:
+def format_mm(p: np.ndarray) -> str:
+    """A position (m) as the "(x, y, z) mm" every workspace message uses."""
     p = np.asarray(p, float).reshape(-1)[:3] * 1e3
     return "(" + ", ".join(f"{v:.1f}" for v in p) + ") mm"
 

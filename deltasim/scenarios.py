@@ -31,7 +31,8 @@ class Scenario:
 
     Disturbance (eq. 47): ``P(t) = amplitude · exp(−decay · t) · sin(ω t)`` N·m added to every
     joint's applied torque for ``t`` in [start, start + duration), **t the absolute simulation
-    time**: 15·10⁶·e^(−14) ≈ 12.5 N·m at the 7 s onset, ≈ 1.7 N·m at 8 s, the size of the other
+    time**: an envelope of 15·10⁶·e^(−14) ≈ 12.5 N·m at the 7 s onset (P(7) = 3.3 N·m, sin 3500 ≈ 0.26),
+    ≈ 1.7 N·m at 8 s, the size of the other
     torques (reading t as time since onset would give 15 MN·m).
 
     Noise (Section 5.3): uniform on [−a, a] per joint, added to the measured joint positions,

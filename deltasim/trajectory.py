@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from deltasim.errors import TrajectoryError, WorkspaceError
-from deltasim.kinematics import DeltaKinematics
+from deltasim.kinematics import DeltaKinematics, format_mm
 
 TRAJECTORY_NAMES = ("T1", "T2", "T3")
 """Names `named_trajectory` and `resolve_trajectory` accept."""
@@ -110,7 +110,7 @@ class TrajectorySpec:
             raise TrajectoryError(f"{where}: need at least 2 waypoints of 3 coordinates each, got shape {w.shape}")
         if not np.all(np.isfinite(w)):
             bad = int(np.argwhere(~np.isfinite(w))[0, 0])
-            raise TrajectoryError(f"{where}: waypoint {bad} {_fmt_mm(w[bad])} is not finite")
+            raise TrajectoryError(f"{where}: waypoint {bad} {format_mm(w[bad])} is not finite")
         for key in ("speed_m_s", "blend_s"):
             value = getattr(self, key)
             if not (_is_number(value) and value > 0):
@@ -134,7 +134,7 @@ class TrajectorySpec:
         if np.any(lengths < MIN_SEGMENT_LENGTH_M):
             i = int(np.argmax(lengths < MIN_SEGMENT_LENGTH_M))
             raise TrajectoryError(
-                f"{where}: waypoint {i + 1} {_fmt_mm(w[i + 1])} repeats waypoint {i}: zero-length segment "
+                f"{where}: waypoint {i + 1} {format_mm(w[i + 1])} repeats waypoint {i}: zero-length segment "
                 f"(consecutive waypoints must be at least {MIN_SEGMENT_LENGTH_M * 1e3:g} mm apart)"
             )
         # A segment too short to reach V before braking runs slower, so that its blends meet.
@@ -414,7 +414,7 @@ def validate(spec: TrajectorySpec, kinematics: DeltaKinematics, spacing_m: float
         try:
             kinematics.inverse(p, check=True)
         except WorkspaceError as exc:
-            raise TrajectoryError(f"{where}: waypoint {i} {_fmt_mm(p)} is not reachable: {exc}") from None
+            raise TrajectoryError(f"{where}: waypoint {i} {format_mm(p)} is not reachable: {exc}") from None
     for i in range(len(w) - 1):
         n = max(2, int(math.ceil(np.linalg.norm(w[i + 1] - w[i]) / spacing_m)) + 1)
         points = w[i] + np.linspace(0.0, 1.0, n)[:, None] * (w[i + 1] - w[i])
@@ -427,8 +427,8 @@ def validate(spec: TrajectorySpec, kinematics: DeltaKinematics, spacing_m: float
                     kinematics.inverse(q, check=True)
                 except WorkspaceError as exc:
                     raise TrajectoryError(
-                        f"{where}: segment from waypoint {i} {_fmt_mm(w[i])} to waypoint {i + 1} {_fmt_mm(w[i + 1])} "
-                        f"leaves the workspace at {_fmt_mm(q)}: {exc}"
+                        f"{where}: segment from waypoint {i} {format_mm(w[i])} to waypoint {i + 1} {format_mm(w[i + 1])} "
+                        f"leaves the workspace at {format_mm(q)}: {exc}"
                     ) from None
             raise  # pragma: no cover - the batch failed, so some single point must
 
@@ -508,8 +508,3 @@ def joint_reference(
 # -- formatting -----------------------------------------------------------------------------------
 def _is_number(value) -> bool:
     return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
-
-
-def _fmt_mm(p) -> str:
-    p = np.asarray(p, float).reshape(-1)[:3] * 1e3
-    return "(" + ", ".join(f"{v:.1f}" for v in p) + ") mm"
