@@ -275,6 +275,8 @@ def view(run, speed: float = 1.0) -> int:
     model, data = plant.model, plant.data
     frame_rate_hz = 60.0
     steps = video_frame_steps(run.time_s, frame_rate_hz, speed, log_duration_s(run))
+    if steps[-1] != len(run) - 1:  # end on the last logged pose, which stays until the window closes
+        steps = np.append(steps, len(run) - 1)
     qpos = replay_qpos(plant, run.alpha_rad[steps], run.platform_position_mm[steps])
     _, reference_world = _path_points_world(plant, run.reference_position_mm)
     with mujoco.viewer.launch_passive(model, data) as viewer:

@@ -207,3 +207,67 @@ def test_headless_video_from_the_command_line_without_mujoco_gl(tmp_path, run_fi
                            "--width", "32", "--height", "32", "--speed", "4"], capture_output=True, text=True, timeout=120, env=env)
     assert proc.returncode == 0, proc.stderr
     assert "2 frames" in proc.stdout  # ceil(~0.93 s * 5 fps / 4)
+
+
+class _FakeViewer:
+    """Stands in for mujoco.viewer's passive handle (no display here): records what each sync shows."""
+
+    def __init__(self, model, data, frames):
+        self.model, self.data, self.frames_left = model, data, frames
+        self.user_scn = mujoco.MjvScene(model, maxgeom=5000)
+        self.shown = []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def is_running(self):
+        return self.frames_left > 0
+
+    def lock(self):
+        import contextlib
+
+        return contextlib.nullcontext()
+
+    def sync(self):
+        self.frames_left -= 1
+        self.shown.append(self.data.qpos.copy())
+
+
+def test_viewer_mode_drives_the_model_from_the_log(monkeypatch, run_files):
+    # the viewer loop with a fake window: it draws the reference path, poses the model from the
+    # logged joint angles, and ends on the last logged pose (platform within 1e-9 m of the log)
+    import mujoco.viewer
+
+    log, _, result = run_files
+    created = {}
+
+    def launch_passive(model, data):
+        created["viewer"] = _FakeViewer(model, data, frames=400)
+        return created["viewer"]
+
+    monkeypatch.setenv("DISPLAY", ":99")
+    monkeypatch.setattr(mujoco.viewer, "launch_passive", launch_passive)
+    monkeypatch.setattr("time.sleep", lambda s: None)
+    # a fast clock: 1/60 s of replay per frame, so 400 frames cover the 1.3 s run at 10x speed
+    ticks = iter(np.arange(0, 1e6, 1.0 / 60.0))
+    monkeypatch.setattr("time.perf_counter", lambda: next(ticks))
+    assert main(["replay", str(log), "--speed", "10"]) == 0
+    viewer = created["viewer"]
+    assert viewer.user_scn.ngeom > 10  # the reference path
+    plant = DeltaPlant()
+    platform = plant.model.body("platform").id
+    qadr = plant.model.jnt_qposadr[plant.model.joint("platform").id]
+    from deltasim.modelgen import world_to_base
+
+    shown_mm = np.array([world_to_base(plant.geometry, q[qadr:qadr + 3]) * 1e3 for q in viewer.shown])
+    logged_mm = result.series["platform_position_mm"]
+    # every frame shows a logged pose (the FK of the logged angles: within 0.01 mm of MuJoCo's
+    # logged platform), in time order, ending on the last one
+    nearest = [int(np.argmin(np.linalg.norm(logged_mm - p, axis=1))) for p in shown_mm]
+    assert all(np.linalg.norm(logged_mm[i] - p) < 0.01 for i, p in zip(nearest, shown_mm))
+    assert nearest == sorted(nearest) and nearest[-1] == len(logged_mm) - 1
+    assert len(set(nearest)) > 5  # it moved
+    assert platform > 0
