@@ -325,38 +325,3 @@ def closed_chain_qpos(g: DeltaGeometry, position_m: np.ndarray, kinematics: Delt
         qpos += [alpha[i : i + 1], q_rod, q_rod]  # shoulder, rod a, rod b
     qpos += [base_to_world(g, p), np.array(BASE_QUAT_WORLD)]
     return np.concatenate(qpos)
-
-
-
-
-def _rotate(q_wxyz: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors v (..., 3) by quaternions q (..., 4) (w, x, y, z), normalised first as MuJoCo does."""
-    q_wxyz = q_wxyz / np.linalg.norm(q_wxyz, axis=-1, keepdims=True)
-    w, u = q_wxyz[..., :1], q_wxyz[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
-
-
-def loop_closure_from_qpos(g: DeltaGeometry, qpos: np.ndarray) -> np.ndarray:
-    """Largest opening (m) of the six loops for configurations in the model's qpos order (..., nq).
-
-    The inverse of `closed_chain_qpos`'s construction: each rod's end (shoulder angle, rod ball
-    quaternion) against its platform joint (platform position and orientation), in MuJoCo's world.
-    Equals the loops' constraint violation MuJoCo reports, without MuJoCo.
-    """
-    q = np.asarray(qpos, float)
-    platform_p, platform_q = q[..., 27:30], q[..., 30:34]
-    worst = np.zeros(q.shape[:-1])
-    for i in range(3):
-        alpha = q[..., 9 * i]
-        u, t = g.radial_unit(i), g.tangent_unit(i)
-        z = np.cross(u, t)
-        c, s = np.cos(alpha)[..., None], np.sin(alpha)[..., None]
-        x_arm, z_arm = c * u + s * z, -s * u + c * z  # the arm frame's axes in Σ (`arm_rotation`)
-        for j, sign in enumerate((1.0, -1.0)):
-            rod = _rotate(q[..., 9 * i + 1 + 4 * j: 9 * i + 5 + 4 * j], np.array([0.0, 0.0, g.forearm_length_m]))
-            local = g.arm_length_m * np.array([1.0, 0.0, 0.0]) + sign * g.parallelogram_width_m / 2 * np.array([0.0, 1.0, 0.0]) + rod
-            end_base = g.base_radius_m * u + local[..., :1] * x_arm + local[..., 1:2] * t + local[..., 2:3] * z_arm
-            site = platform_p + _rotate(platform_q, g.platform_radius_m * u + sign * g.parallelogram_width_m / 2 * t)
-            worst = np.maximum(worst, np.linalg.norm(base_to_world(g, end_base) - site, axis=-1))
-    return worst

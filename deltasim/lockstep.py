@@ -25,11 +25,19 @@ from deltasim.control.ctc import planned_state
 from deltasim.control.gains import load_gains, make_controller
 from deltasim.errors import ConfigError, DeltaSimError, DivergenceError
 from deltasim.geometry import DeltaGeometry
-from deltasim.kinematics import loop_closure_from_qpos
 from deltasim.metrics import performance_indexes_from_sums, square_sums
 from deltasim.names import Controller, VelocitySource
-from deltasim.plant import DeltaPlant, payload_variant, platform_position_from_pose, platform_tilt_from_pose
-from deltasim.simulate import BLOCK_STEPS, RunConfig, RunResult, ctc_parameters, first_failure, simulate
+from deltasim.plant import LOOP_SENSOR_PREFIX, DeltaPlant, payload_variant, platform_position_from_pose, platform_tilt_from_pose
+from deltasim.simulate import (
+    BLOCK_STEPS,
+    LOOP_CLOSURE_LIMIT_M,
+    TORQUE_LIMIT_NM,
+    RunConfig,
+    RunResult,
+    ctc_parameters,
+    first_failure,
+    simulate,
+)
 from deltasim.trajectory import joint_reference
 
 __all__ = ["RunSummary", "run_single", "run_summaries", "summarize"]
@@ -116,9 +124,10 @@ class _Lockstep:
     the envelope's extremes, so memory does not grow with B × duration.
 
     Every step does what `deltasim.simulate` does for one run, in the same order with the same
-    float operations; what differs is the summation order of the indexes and the computation of
-    the loop-closure error from the configuration (`kinematics.loop_closure_from_qpos`) instead of
-    MuJoCo's constraint rows, both at round-off level (`tests/test_lockstep.py`).
+    float operations; what differs is the outer loop's matrix product over 3·B channels and the
+    summation order of the indexes, both at round-off level; the loop closure comes from sensors
+    at both ends of each loop (`plant.LOOP_SENSOR_PREFIX`), the same positions MuJoCo's constraint
+    rows subtract (`tests/test_lockstep.py`).
     """
 
     def __init__(self, configs: list[RunConfig], threads: int):
@@ -129,7 +138,7 @@ class _Lockstep:
         self.dt = first.dt_s
         self.geometry = first.geometry
         self._threads = max(0, int(threads))
-        self._base = DeltaPlant(first.geometry, model_dir=first.robot_dir)
+        self._base = DeltaPlant(first.geometry, model_dir=first.robot_dir, loop_sensors=True)
         self.reference = joint_reference(first.trajectory, self._base.kinematics, dt_s=self.dt)
         self.n = len(self.reference)
         self._models, self._layouts = self._models_of(configs)
@@ -139,7 +148,12 @@ class _Lockstep:
         self._layout_models = {layout: [self._models[i] for i in idx] for layout, idx in self._layouts.items()}
         self._spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
         nstate = mujoco.mj_stateSize(self._base.model, self._spec)
+        m = self._base.model
         self._layout_out = {layout: np.empty((len(idx), 1, nstate)) for layout, idx in self._layouts.items()}
+        self._layout_sensors = {layout: np.empty((len(idx), 1, m.nsensordata)) for layout, idx in self._layouts.items()}
+        self._sensors = np.empty((self.b, m.nsensordata))
+        loop = [i for i in range(m.nsensor) if m.sensor(i).name.startswith(LOOP_SENSOR_PREFIX)]
+        self._loop_sensors = slice(int(m.sensor_adr[loop[0]]), int(m.sensor_adr[loop[-1]]) + 3)
         self._setup_controller(first)
         self._setup_effects(configs)
 
@@ -159,7 +173,7 @@ class _Lockstep:
             if key not in cache:
                 if mass > 0:
                     if template is None:
-                        template = DeltaPlant(c.geometry, model_dir=c.robot_dir, payload_kg=1.0)
+                        template = DeltaPlant(c.geometry, model_dir=c.robot_dir, payload_kg=1.0, loop_sensors=True)
                     model = payload_variant(template, mass, offset)
                 else:
                     model = copy.copy(base.model) if friction is not None else base.model
@@ -259,9 +273,10 @@ class _Lockstep:
         alpha_at, alpha_dot_at = qpos_at[base.shoulder_qpos], qvel_at[base.shoulder_dofs]
         self.outer_loop.reset()
         acc = _Accumulator(b, base.model.jnt_range, base.model, self.geometry)
-        block = _Block(BLOCK_STEPS, b, base.model.nq)
+        block = _Block(BLOCK_STEPS, b, base.model.nq, self._loop_sensors.stop - self._loop_sensors.start)
         previous_measured = self._measure(0, state[:, alpha_at], state[:, alpha_dot_at], state[:, alpha_at])[0]
         applied = np.zeros((b, 3))
+        warmstart = np.zeros((b, base.model.nv))  # a run starts from rest and no warm start, as a single run does
         active = np.ones(b, dtype=bool)
         reference_mm = self.reference.position_m * 1e3
         for k in range(n):
@@ -272,26 +287,36 @@ class _Lockstep:
             applied = self._apply(k, commanded, applied)
             ctrl = applied + self.disturbance[k] if self.disturbance is not None else applied
             block.keep(k, state[:, 1:1 + nq], alpha, alpha_dot, commanded, applied)
-            self._step_physics(state, ctrl, out, active)
+            self._step_physics(state, ctrl, out, warmstart)
+            # The solver's warm start for the next step: this step's acceleration, from the velocity
+            # change (the exact one is not among rollout's outputs). Carried per run, it makes each
+            # run independent of which thread stepped it before.
+            np.subtract(out[:, 0, qvel_at], state[:, qvel_at], out=warmstart)
+            warmstart *= 1.0 / dt
             block.time_ok[block.size - 1] = np.abs(out[:, 0, 0] - (k + 1) * dt) < 0.5 * dt  # MuJoCo reset a run
+            block.loop_ends[block.size - 1] = self._sensors[:, self._loop_sensors]  # of state k, as the constraint rows
             state, out = out[:, 0, :], state[:, None, :]  # ping-pong: the next step reads this one's output
             if block.size == BLOCK_STEPS or k == n - 1:
                 acc.add(block, self.reference, reference_mm, active)
                 block.clear()
         return acc.summaries()
 
-    def _step_physics(self, state: np.ndarray, ctrl: np.ndarray, out: np.ndarray, active: np.ndarray) -> None:
-        """One MuJoCo step of every run: one threaded rollout call per model layout."""
+    def _step_physics(self, state: np.ndarray, ctrl: np.ndarray, out: np.ndarray, warmstart: np.ndarray) -> None:
+        """One MuJoCo step of every run: one threaded rollout call per model layout. The sensors
+        (`_sensors`) are those MuJoCo computed for the state the step started from."""
         if len(self._layouts) == 1:  # every run has the same layout: no gathering
             ((layout, runs),) = self._layouts.items()
+            sensors = self._layout_sensors[layout]
             self._rollout.rollout(self._layout_models[layout], self._datas[layout], state, ctrl[:, None, :], nstep=1,
-                                  state=out, skip_checks=True)
+                                  initial_warmstart=warmstart, state=out, sensordata=sensors, skip_checks=True)
+            self._sensors[:] = sensors[:, 0]
             return
         for layout, runs in self._layouts.items():
-            sub_out = self._layout_out[layout]
+            sub_out, sensors = self._layout_out[layout], self._layout_sensors[layout]
             self._rollout.rollout(self._layout_models[layout], self._datas[layout], state[runs], ctrl[runs][:, None, :], nstep=1,
-                                  state=sub_out, skip_checks=True)
+                                  initial_warmstart=warmstart[runs], state=sub_out, sensordata=sensors, skip_checks=True)
             out[runs] = sub_out
+            self._sensors[runs] = sensors[:, 0]
 
 
 
@@ -299,8 +324,9 @@ class _Lockstep:
 class _Block:
     """The raw rows of the last `capacity` steps of every run: (steps, runs, ...)."""
 
-    def __init__(self, capacity: int, runs: int, nq: int):
+    def __init__(self, capacity: int, runs: int, nq: int, n_loop_sensors: int):
         self.qpos = np.empty((capacity, runs, nq))
+        self.loop_ends = np.empty((capacity, runs, n_loop_sensors))
         self.alpha = np.empty((capacity, runs, 3))
         self.alpha_dot = np.empty((capacity, runs, 3))
         self.commanded = np.empty((capacity, runs, 3))
@@ -335,52 +361,62 @@ class _Accumulator:
         self.stops: list[dict[str, float]] = [{} for _ in range(runs)]
         shoulders = [model.joint(f"shoulder{i}").id for i in (1, 2, 3)]
         balls = [model.joint(f"rod{i}{s}_ball").id for i in (1, 2, 3) for s in "ab"]
-        self._shoulder_range = joint_range[shoulders]  # (3, 2) rad
+        self._shoulder_low, self._shoulder_high = joint_range[shoulders, 0], joint_range[shoulders, 1]  # rad
         self._shoulder_names = [f"shoulder{i}" for i in (1, 2, 3)]
-        self._ball_cone = joint_range[balls][:, 1]
-        self._ball_quat = [int(model.jnt_qposadr[j]) for j in balls]
+        self._ball_cone = joint_range[balls, 1]
+        self._ball_quat = np.array([int(model.jnt_qposadr[j]) for j in balls])[:, None] + np.arange(4)  # (6, 4) qpos indices
         self._ball_names = [model.joint(j).name for j in balls]
         self._platform_qpos = int(model.jnt_qposadr[model.joint("platform").id])
 
     def add(self, block: _Block, reference, reference_mm: np.ndarray, active: np.ndarray) -> None:
-        """Fold a block of steps in, run by run, up to each run's first sample outside the envelope."""
+        """Fold a block of steps in, every run at once, each up to its first sample outside the envelope."""
         m, k0 = block.size, block.start
         rows = slice(k0, k0 + m)
         qpos = block.qpos[:m]
         pose = qpos[..., self._platform_qpos: self._platform_qpos + 7]
         position_mm = platform_position_from_pose(self.geometry, pose) * 1e3
         tilt_deg = np.degrees(platform_tilt_from_pose(pose))
-        closure_mm = loop_closure_from_qpos(self.geometry, qpos) * 1e3
+        ends = block.loop_ends[:m].reshape(m, self.runs, -1, 2, 3)  # MuJoCo's two ends of each loop, world frame
+        closure_mm = np.sqrt(np.max(np.sum(np.square(ends[..., 0, :] - ends[..., 1, :]), axis=-1), axis=-1)) * 1e3
         t = reference.t_s[rows]
-        for r in (int(x) for x in np.flatnonzero(active)):
+        # Runs whose block holds a sample outside the envelope are cut there (as `simulate` cuts its log).
+        peak = np.max(np.abs(block.commanded[:m]), axis=2)
+        outside = (~np.all(np.isfinite(block.alpha[:m]), axis=2) | ~(peak <= TORQUE_LIMIT_NM)
+                   | ~(closure_mm <= LOOP_CLOSURE_LIMIT_M * 1e3) | ~block.time_ok[:m])
+        last = np.full(self.runs, m)
+        for r in np.flatnonzero(active & outside.any(axis=0)):
             failure = first_failure(t, block.alpha[:m, r], block.commanded[:m, r], closure_mm[:, r], not block.time_ok[:m, r].all())
-            last = m if failure is None else failure[0]
-            if last:
-                sums = square_sums(reference_mm[k0:k0 + last], position_mm[:last, r], reference.alpha_rad[k0:k0 + last],
-                                   block.alpha[:last, r], reference.alpha_dot_rad_s[k0:k0 + last], block.alpha_dot[:last, r],
-                                   block.applied[:last, r])
-                for key, value in sums.items():
-                    self.sums[key][r] += value
-                self.steps[r] += last
-                self.peak_torque[r] = max(self.peak_torque[r], float(np.max(np.abs(block.applied[:last, r]))))
-                self.max_closure[r] = max(self.max_closure[r], float(np.max(closure_mm[:last, r])))
-                self.max_tilt[r] = max(self.max_tilt[r], float(np.max(tilt_deg[:last, r])))
-                self._note_stops(r, t[:last], block.alpha[:last, r], qpos[:last, r])
             if failure is not None:
+                last[r] = failure[0]
                 self.failure[r] = failure[1]
                 active[r] = False
+        was_active = active | (last < m)  # runs cut in this block keep their steps before the cut
+        kept = (np.arange(m)[:, None] < last[None, :]) & was_active[None, :]  # (m, runs)
+        w = kept[..., None]
 
-    def _note_stops(self, r: int, t: np.ndarray, alpha: np.ndarray, qpos: np.ndarray) -> None:
-        lo, hi = self._shoulder_range[:, 0], self._shoulder_range[:, 1]
-        at_stop = (alpha < lo) | (alpha > hi)
-        for s in np.flatnonzero(at_stop.any(axis=0)):
-            self.stops[r].setdefault(self._shoulder_names[s], float(t[np.argmax(at_stop[:, s])]))
-        for b, adr in enumerate(self._ball_quat):
-            q = qpos[:, adr: adr + 4]
-            angle = 2.0 * np.arccos(np.minimum(1.0, np.abs(q[:, 0]) / np.linalg.norm(q, axis=1)))
-            beyond = angle > self._ball_cone[b]
-            if beyond.any():
-                self.stops[r].setdefault(self._ball_names[b], float(t[np.argmax(beyond)]))
+        def z(x):  # steps after a run's failure (or of a run already stopped) count for nothing
+            return np.where(w, x, 0.0)
+
+        sums = square_sums(z(reference_mm[rows, None, :]), z(position_mm), z(reference.alpha_rad[rows, None, :]), z(block.alpha[:m]),
+                           z(reference.alpha_dot_rad_s[rows, None, :]), z(block.alpha_dot[:m]), z(block.applied[:m]))
+        for key, value in sums.items():
+            self.sums[key] += value
+        self.steps += kept.sum(axis=0)
+        self.peak_torque = np.maximum(self.peak_torque, np.max(np.abs(z(block.applied[:m])), axis=(0, 2)))
+        self.max_closure = np.maximum(self.max_closure, np.max(np.where(kept, closure_mm, 0.0), axis=0))
+        self.max_tilt = np.maximum(self.max_tilt, np.max(np.where(kept, tilt_deg, 0.0), axis=0))
+        self._note_stops(t, block.alpha[:m], qpos, kept)
+
+    def _note_stops(self, t: np.ndarray, alpha: np.ndarray, qpos: np.ndarray, kept: np.ndarray) -> None:
+        at_shoulder_stop = ((alpha < self._shoulder_low) | (alpha > self._shoulder_high)) & kept[..., None]  # (m, runs, 3)
+        q = qpos[..., self._ball_quat]  # (m, runs, 6, 4)
+        angle = 2.0 * np.arccos(np.minimum(1.0, np.abs(q[..., 0]) / np.linalg.norm(q, axis=-1)))
+        at_ball_stop = (angle > self._ball_cone) & kept[..., None]
+        for hits, names in ((at_shoulder_stop, self._shoulder_names), (at_ball_stop, self._ball_names)):
+            if not hits.any():
+                continue
+            for r, j in zip(*np.nonzero(hits.any(axis=0))):
+                self.stops[int(r)].setdefault(names[int(j)], float(t[np.argmax(hits[:, r, j])]))
 
     def summaries(self) -> list[RunSummary]:
         out = []
@@ -396,3 +432,4 @@ class _Accumulator:
                 max_platform_tilt_deg=float(self.max_tilt[r]), stops=stops, steps=int(self.steps[r]),
             ))
         return out
+

@@ -76,10 +76,30 @@ def _payload_inertia(mass_kg: float) -> list[float]:
     return [mass_kg * (3 * r * r + h * h) / 12, mass_kg * (3 * r * r + h * h) / 12, mass_kg * r * r / 2]
 
 
-def _model_with_payload(scene_path: Path, payload_kg: float, offset_m: tuple[float, float, float]) -> mujoco.MjModel:
-    """Compile the scene with a solid cylinder of `payload_kg` welded under the platform, its centre
-    of mass moved by `offset_m` (Σ axes, m) from the platform axis."""
+LOOP_SENSOR_PREFIX = "loop_"
+"""Name prefix of the optional `framepos` sensors of the loops' two ends (``loop_rod1a_end``,
+``loop_platform_joint1a``, ...): MuJoCo's own positions of what each connect constraint ties."""
+
+
+def _compile(scene_path: Path, payload_kg: float, offset_m: tuple[float, float, float], loop_sensors: bool) -> mujoco.MjModel:
+    """The plant's MuJoCo model: the scene, with a payload if `payload_kg` > 0, and with the loops'
+    end-point sensors if asked (they observe, and change nothing of the dynamics)."""
+    if payload_kg <= 0 and not loop_sensors:
+        return mujoco.MjModel.from_xml_path(str(scene_path))
     spec = mujoco.MjSpec.from_file(str(scene_path))
+    if payload_kg > 0:
+        _add_payload(spec, payload_kg, offset_m)
+    if loop_sensors:
+        for eq in spec.equalities:
+            for site in (eq.name1, eq.name2):
+                sensor = spec.add_sensor(name=f"{LOOP_SENSOR_PREFIX}{site}", type=mujoco.mjtSensor.mjSENS_FRAMEPOS)
+                sensor.objtype, sensor.objname = mujoco.mjtObj.mjOBJ_SITE, site
+    return spec.compile()
+
+
+def _add_payload(spec: mujoco.MjSpec, payload_kg: float, offset_m: tuple[float, float, float]) -> None:
+    """A solid cylinder of `payload_kg` welded under the platform, its centre of mass moved by
+    `offset_m` (Σ axes, m) from the platform axis."""
     platform = spec.body("platform")
     # The platform frame is Σ's orientation: +z points down, so the payload hangs at +z.
     mount_z = float(spec.site("payload_mount").pos[2])
@@ -93,7 +113,6 @@ def _model_with_payload(scene_path: Path, payload_kg: float, offset_m: tuple[flo
         name="payload", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[r, h / 2, 0], contype=0, conaffinity=0,
         density=0, group=2, rgba=[0.8, 0.45, 0.1, 1.0],
     )
-    return spec.compile()
 
 
 def payload_variant(template: DeltaPlant, payload_kg: float, offset_m: tuple[float, float, float]) -> mujoco.MjModel:
@@ -148,6 +167,9 @@ class DeltaPlant:
     shoulder_viscous_nms, shoulder_coulomb_nm
         Friction at the three shoulders, added to the model's own (MuJoCo ``damping`` and
         ``frictionloss``): a plant effect the controller does not know.
+    loop_sensors
+        Add `framepos` sensors at both ends of every loop (`LOOP_SENSOR_PREFIX`), so that a
+        rollout's sensor data carries the loops' closure (`deltasim.lockstep`).
     substeps
         Physics steps per `step` call (the control period is ``substeps * model timestep``).
     """
@@ -161,6 +183,7 @@ class DeltaPlant:
         payload_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
         shoulder_viscous_nms: float = 0.0,
         shoulder_coulomb_nm: float = 0.0,
+        loop_sensors: bool = False,
     ):
         if not (math.isfinite(payload_kg) and payload_kg >= 0):
             raise ConfigError(f"payload mass must be >= 0 kg, got {payload_kg!r}")
@@ -176,8 +199,7 @@ class DeltaPlant:
         self.kinematics = DeltaKinematics(geometry)
         self.payload_kg = float(payload_kg)
         self.substeps = int(substeps)
-        self.model = (_model_with_payload(scene, payload_kg, payload_offset_m) if payload_kg > 0
-                      else mujoco.MjModel.from_xml_path(str(scene)))
+        self.model = _compile(scene, payload_kg, payload_offset_m, loop_sensors)
         m = self.model
         self._shoulder_qpos = np.array([m.jnt_qposadr[m.joint(f"shoulder{i}").id] for i in (1, 2, 3)])
         self._shoulder_dof = np.array([m.jnt_dofadr[m.joint(f"shoulder{i}").id] for i in (1, 2, 3)])

@@ -383,6 +383,25 @@ def fmu_costs(traj: str, repeat: int) -> dict[tuple[str, float], float]:
     return best
 
 
+# -- 11. the 1000-sample x 2-controller T1 campaign -----------------------------------------------------
+def campaign_wall_time(physics_s: float, workers: int) -> None:
+    """Section 11: `deltasim campaign examples/campaigns/throughput.toml` as a process, its wall time
+    against the physics floor (its run-steps times raw mj_step, spread over the workers)."""
+    from deltasim.trajectory import named_trajectory
+
+    spec = Path(__file__).resolve().parent.parent / "examples" / "campaigns" / "throughput.toml"
+    steps = (int(math.ceil(named_trajectory("T1").duration_s / 1e-3 - 1e-9)) + 1) * 2000
+    floor = steps * physics_s / workers
+    console = Path(sys.executable).with_name("deltasim")
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        subprocess.run([str(console), "campaign", str(spec), "--out", str(Path(tmp) / "c"), "--workers", str(workers)],
+                       check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        wall = time.perf_counter() - start
+    print(f"\n11. the 1000-sample x 2-controller T1 campaign (examples/campaigns/throughput.toml, {steps / 1e6:.1f} M run-steps, {workers} workers)")
+    print(f"   {wall / 60:5.2f} min wall (aim <= 6 min); physics floor {floor / 60:5.2f} min; ratio {wall / floor:4.2f} (aim <= 1.4)")
+
+
 # -- 10. Dask overhead against a bare process pool ----------------------------------------------------
 def _campaign_tasks(samples: int, chunk: int):
     """The tasks of a T1 x FOPID/IOPID campaign over the paper_claims parameters (what `deltasim campaign` runs)."""
@@ -473,6 +492,7 @@ def main() -> None:
     parser.add_argument("--env-repeat", type=int, default=5, help="alternated measurements of each pair in section 8 (best kept)")
     parser.add_argument("--no-fmu", action="store_true", help="skip section 9 (the FMU)")
     parser.add_argument("--dask", action="store_true", help="also measure Dask's overhead against a process pool (section 10)")
+    parser.add_argument("--campaign", action="store_true", help="also run the 1000-sample x 2-controller T1 campaign (section 11, ~5 min)")
     parser.add_argument("--only-dask", action="store_true", help="only section 10")
     parser.add_argument("--dask-samples", type=int, default=16, help="samples of the section-10 campaign (x 2 controllers)")
     parser.add_argument("--dask-chunk", type=int, default=4, help="samples per task in section 10")
@@ -552,6 +572,8 @@ def main() -> None:
 
     if args.dask:
         print_dask_overhead(args.jobs, args.dask_samples, args.dask_chunk, args.dask_repeat)
+    if args.campaign:
+        campaign_wall_time(physics, args.jobs)
 
 
 if __name__ == "__main__":

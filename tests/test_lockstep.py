@@ -32,9 +32,9 @@ route_mujoco_warnings_to_logging()  # the diverging run's MuJoCo warnings go to 
 """The issue's bound. Observed 1e-12 to 2e-10: the outer loop's matmul over 3·B channels and the
 indexes' blocked sums round differently, and a model mismatch scales the CTC terms after rather
 than before they are formed."""
-CLOSURE_ABSOLUTE_MM = 1e-6
-"""The lockstep path computes the loop closure from the configuration, the single one reads
-MuJoCo's constraint rows: they agree to 1e-10 m (0.2 nm observed)."""
+CLOSURE_ABSOLUTE_MM = 1e-9
+"""Both paths read the loop closure from the same framepos sensors at the two ends of each
+connect constraint, so they agree to the physics' own rounding (1e-12 mm observed)."""
 
 
 @pytest.mark.parametrize("controller", ["fopid", "iopid"])
