@@ -196,6 +196,7 @@ class _Lockstep:
         model = parameters.dynamic_model(self.geometry)
         terms = model.ctc_terms(parameters.values, planned_state(self.reference))
         self.inertia = terms.inertia
+        self.feedforward = np.tile(self.reference.alpha_ddot_rad_s2, (1, self.b))  # (steps, 3·B) rad/s²
         self.amplitude, self.phase = np.hypot(terms.sin_coef, terms.cos_coef), np.arctan2(terms.cos_coef, terms.sin_coef)
         self.offset = terms.offset if np.any(terms.offset) else None
         # Model mismatch: inertia and every other parameter scaled (ParameterSet.scaled); the
@@ -241,7 +242,7 @@ class _Lockstep:
     def _torque(self, k: int, measured: np.ndarray, measured_dot: np.ndarray) -> np.ndarray:
         r = self.reference
         accel = self.outer_loop.acceleration((measured - r.alpha_rad[k]).ravel(), (measured_dot - r.alpha_dot_rad_s[k]).ravel(),
-                                             np.tile(r.alpha_ddot_rad_s2[k], self.b)).reshape(self.b, 3)
+                                             self.feedforward[k]).reshape(self.b, 3)
         torque = self.inertia_b * accel + self.gravity_b * (self.amplitude[k] * np.sin(measured + self.phase[k]))
         if self.offset is not None:
             torque += self.gravity_b * self.offset[k]

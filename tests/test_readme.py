@@ -67,7 +67,8 @@ def test_every_tour_command_works_as_written_from_an_empty_folder(tmp_path):
     runs = tmp_path / "runs"
     for name in ("T1_fopid.mcap", "T2_fopid.mcap", "T2_iopid_payload_gains-tuned_tracking.png", "my_path_fopid_noise_seed3.mcap",
                  "T1_fopid_physical.json", "T1_fopid_model-T1_fopid_physical.metrics.json", "batch/report.md",
-                 "replay/T1_fopid_tracking.png", "../robots/my_robot/robot.json"):
+                 "replay/T1_fopid_tracking.png", "../robots/my_robot/robot.json",
+                 "my_campaign/results.parquet", "my_campaign/report.md", "delta.fmu"):
         assert (runs / name).is_file(), name
     assert (tmp_path / "T1.mp4").stat().st_size > 10_000
     print("tour timings (s):", timings)

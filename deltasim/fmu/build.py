@@ -34,6 +34,7 @@ from deltasim.fmu.manifest import MANIFEST_FILE, MODEL_FOLDER, FmuManifest, hash
 from deltasim.fmu.variables import MODEL_IDENTIFIER
 from deltasim.geometry import PAPER_GEOMETRY, DeltaGeometry
 from deltasim.names import VelocitySource
+from deltasim.outputs import publishing
 from deltasim.scenarios import Scenario
 
 __all__ = ["CONTROLLER_SIDE", "PLANT_EFFECTS", "ExportedFmu", "export_fmu", "plant_side", "stage_resources"]
@@ -186,15 +187,8 @@ def export_fmu(out: str | os.PathLike, scenario: Scenario = Scenario(), robot_di
         script.write_text(SCRIPT.format(version=__version__), encoding="utf-8")
         with user_file(out.parent, "write the FMU into"):
             out.parent.mkdir(parents=True, exist_ok=True)
-            handle, partial = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".fmu", dir=out.parent)
-            os.close(handle)
-        try:
-            _build(FmuBuilder, script, Path(partial), [stage / MODEL_FOLDER, stage / MANIFEST_FILE])
-            with user_file(out, "write"):
-                os.replace(partial, out)
-        finally:
-            if os.path.exists(partial):
-                os.unlink(partial)
+        with publishing(out, "write the FMU") as partial:
+            _build(FmuBuilder, script, partial, [stage / MODEL_FOLDER, stage / MANIFEST_FILE])
     return ExportedFmu(out, manifest, out.stat().st_size)
 
 
