@@ -13,7 +13,6 @@ A run that diverges is a result (`status` ``diverged``, with the reason), not an
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -27,7 +26,7 @@ from deltasim.errors import ConfigError, DeltaSimError, DivergenceError
 from deltasim.geometry import DeltaGeometry
 from deltasim.metrics import performance_indexes_from_sums, square_sums
 from deltasim.names import Controller, VelocitySource
-from deltasim.plant import LOOP_SENSOR_PREFIX, DeltaPlant, payload_variant, platform_position_from_pose, platform_tilt_from_pose
+from deltasim.plant import PlantBatch, platform_position_from_pose, platform_tilt_from_pose
 from deltasim.simulate import (
     BLOCK_STEPS,
     LOOP_CLOSURE_LIMIT_M,
@@ -36,6 +35,7 @@ from deltasim.simulate import (
     RunResult,
     ctc_parameters,
     first_failure,
+    plant_variant,
     simulate,
 )
 from deltasim.trajectory import joint_reference
@@ -119,75 +119,30 @@ def run_summaries(configs: Sequence[RunConfig], threads: int = 1) -> list[RunSum
 class _Lockstep:
     """B runs of one trajectory and built-in controller advanced together, one control step at a
     time: sensors, computed torque (the outer loop as one bank of 3·B channels), actuators and
-    MuJoCo (one `mujoco.rollout` call with nstep=1 for all runs of a model layout) vectorised
+    the plants (`plant.PlantBatch`: one threaded rollout call per model layout) vectorised
     over runs; the record is reduced per block of steps to the running sums of eq. (43)-(46) and
     the envelope's extremes, so memory does not grow with B × duration.
 
     Every step does what `deltasim.simulate` does for one run, in the same order with the same
     float operations; what differs is the outer loop's matrix product over 3·B channels and the
-    summation order of the indexes, both at round-off level; the loop closure comes from sensors
-    at both ends of each loop (`plant.LOOP_SENSOR_PREFIX`), the same positions MuJoCo's constraint
-    rows subtract (`tests/test_lockstep.py`).
+    summation order of the indexes, both at round-off level (`tests/test_lockstep.py`).
     """
 
     def __init__(self, configs: list[RunConfig], threads: int):
-        from mujoco import rollout
-
         first = configs[0]
         self.configs, self.b = configs, len(configs)
         self.dt = first.dt_s
         self.geometry = first.geometry
-        self._threads = max(0, int(threads))
-        self._base = DeltaPlant(first.geometry, model_dir=first.robot_dir, loop_sensors=True)
+        self.plants = PlantBatch(first.geometry, first.robot_dir, [plant_variant(c.scenario) for c in configs], threads)
+        self._base = self.plants.base
+        if abs(self.plants.dt_s - self.dt) > 1e-12:
+            raise ConfigError(f"plant control period {self.plants.dt_s} s differs from the loop's {self.dt} s")
         self.reference = joint_reference(first.trajectory, self._base.kinematics, dt_s=self.dt)
         self.n = len(self.reference)
-        self._models, self._layouts = self._models_of(configs)
-        self._rollout = rollout.Rollout(nthread=self._threads if self._threads > 1 else 0)
-        self._datas = {layout: [mujoco.MjData(self._models[idx[0]]) for _ in range(max(1, self._threads))]
-                       for layout, idx in self._layouts.items()}
-        self._layout_models = {layout: [self._models[i] for i in idx] for layout, idx in self._layouts.items()}
-        self._spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-        nstate = mujoco.mj_stateSize(self._base.model, self._spec)
-        m = self._base.model
-        self._layout_out = {layout: np.empty((len(idx), 1, nstate)) for layout, idx in self._layouts.items()}
-        self._layout_sensors = {layout: np.empty((len(idx), 1, m.nsensordata)) for layout, idx in self._layouts.items()}
-        self._sensors = np.empty((self.b, m.nsensordata))
-        loop = [i for i in range(m.nsensor) if m.sensor(i).name.startswith(LOOP_SENSOR_PREFIX)]
-        self._loop_sensors = slice(int(m.sensor_adr[loop[0]]), int(m.sensor_adr[loop[-1]]) + 3)
         self._setup_controller(first)
         self._setup_effects(configs)
 
     # -- set-up ----------------------------------------------------------------------------------
-    def _models_of(self, configs):
-        """A MuJoCo model per run (shared where runs' plants are the same) and the runs of each
-        model layout (with or without a payload body): one rollout call per layout and step."""
-        base = self._base
-        template: DeltaPlant | None = None
-        models: list[mujoco.MjModel] = []
-        cache: dict[tuple, mujoco.MjModel] = {}
-        for c in configs:
-            payload, friction = c.scenario.payload, c.scenario.friction
-            mass = c.scenario.plant_payload_kg
-            offset = tuple(v * 1e-3 for v in payload.com_offset_mm) if payload is not None else (0.0, 0.0, 0.0)
-            key = (mass, offset, (friction.viscous_nms, friction.coulomb_nm) if friction is not None else None)
-            if key not in cache:
-                if mass > 0:
-                    if template is None:
-                        template = DeltaPlant(c.geometry, model_dir=c.robot_dir, payload_kg=1.0, loop_sensors=True)
-                    model = payload_variant(template, mass, offset)
-                else:
-                    model = copy.copy(base.model) if friction is not None else base.model
-                if friction is not None:
-                    dofs = base.shoulder_dofs
-                    model.dof_damping[dofs] += friction.viscous_nms
-                    model.dof_frictionloss[dofs] += friction.coulomb_nm
-                cache[key] = model
-            models.append(cache[key])
-        layouts: dict[bool, list[int]] = {}
-        for i, c in enumerate(configs):
-            layouts.setdefault(c.scenario.plant_payload_kg > 0, []).append(i)
-        return models, {k: np.array(v) for k, v in layouts.items()}
-
     def _setup_controller(self, first: RunConfig) -> None:
         gains = load_gains(first.controller, first.gains_source)
         parameters = ctc_parameters(first, self._base)
@@ -260,66 +215,30 @@ class _Lockstep:
 
     # -- the run ---------------------------------------------------------------------------------
     def run(self) -> list[RunSummary]:
-        n, b, dt = self.n, self.b, self.dt
-        base = self._base
-        base.reset(self.reference.position_m[0])
-        nstate = mujoco.mj_stateSize(base.model, self._spec)
-        start_state = np.empty(nstate)
-        mujoco.mj_getState(base.model, base.data, start_state, self._spec)
-        state = np.tile(start_state, (b, 1))
-        out = np.empty((b, 1, nstate))
-        nq = base.model.nq
-        qpos_at = 1 + np.arange(nq)  # FULLPHYSICS: time, qpos, qvel, ...
-        qvel_at = 1 + base.model.nq + np.arange(base.model.nv)
-        alpha_at, alpha_dot_at = qpos_at[base.shoulder_qpos], qvel_at[base.shoulder_dofs]
+        n, b = self.n, self.b
+        plants, base = self.plants, self._base
+        plants.reset(self.reference.position_m[0])
         self.outer_loop.reset()
         acc = _Accumulator(b, base.model.jnt_range, base.model, self.geometry)
-        block = _Block(BLOCK_STEPS, b, base.model.nq, self._loop_sensors.stop - self._loop_sensors.start)
-        previous_measured = self._measure(0, state[:, alpha_at], state[:, alpha_dot_at], state[:, alpha_at])[0]
+        block = _Block(BLOCK_STEPS, b, plants.nq, plants.n_loop_sensors)
+        previous_measured = self._measure(0, plants.alpha, plants.alpha_dot, plants.alpha)[0]
         applied = np.zeros((b, 3))
-        warmstart = np.zeros((b, base.model.nv))  # a run starts from rest and no warm start, as a single run does
         active = np.ones(b, dtype=bool)
         reference_mm = self.reference.position_m * 1e3
         for k in range(n):
-            alpha, alpha_dot = state[:, alpha_at], state[:, alpha_dot_at]
+            alpha, alpha_dot = plants.alpha, plants.alpha_dot
             measured, measured_dot = self._measure(k, alpha, alpha_dot, previous_measured)
             previous_measured = measured
             commanded = self._torque(k, measured, measured_dot)
             applied = self._apply(k, commanded, applied)
-            ctrl = applied + self.disturbance[k] if self.disturbance is not None else applied
-            block.keep(k, state[:, 1:1 + nq], alpha, alpha_dot, commanded, applied)
-            self._step_physics(state, ctrl, out, warmstart)
-            # The solver's warm start for the next step: this step's acceleration, from the velocity
-            # change (the exact one is not among rollout's outputs). Carried per run, it makes each
-            # run independent of which thread stepped it before.
-            np.subtract(out[:, 0, qvel_at], state[:, qvel_at], out=warmstart)
-            warmstart *= 1.0 / dt
-            block.time_ok[block.size - 1] = np.abs(out[:, 0, 0] - (k + 1) * dt) < 0.5 * dt  # MuJoCo reset a run
-            block.loop_ends[block.size - 1] = self._sensors[:, self._loop_sensors]  # of state k, as the constraint rows
-            state, out = out[:, 0, :], state[:, None, :]  # ping-pong: the next step reads this one's output
+            block.keep(k, plants.qpos, alpha, alpha_dot, commanded, applied)
+            plants.step(applied + self.disturbance[k] if self.disturbance is not None else applied)
+            block.time_ok[block.size - 1] = plants.time_ok  # MuJoCo reset a run
+            block.loop_ends[block.size - 1] = plants.loop_ends  # of state k, as the constraint rows
             if block.size == BLOCK_STEPS or k == n - 1:
                 acc.add(block, self.reference, reference_mm, active)
                 block.clear()
         return acc.summaries()
-
-    def _step_physics(self, state: np.ndarray, ctrl: np.ndarray, out: np.ndarray, warmstart: np.ndarray) -> None:
-        """One MuJoCo step of every run: one threaded rollout call per model layout. The sensors
-        (`_sensors`) are those MuJoCo computed for the state the step started from."""
-        if len(self._layouts) == 1:  # every run has the same layout: no gathering
-            ((layout, runs),) = self._layouts.items()
-            sensors = self._layout_sensors[layout]
-            self._rollout.rollout(self._layout_models[layout], self._datas[layout], state, ctrl[:, None, :], nstep=1,
-                                  initial_warmstart=warmstart, state=out, sensordata=sensors, skip_checks=True)
-            self._sensors[:] = sensors[:, 0]
-            return
-        for layout, runs in self._layouts.items():
-            sub_out, sensors = self._layout_out[layout], self._layout_sensors[layout]
-            self._rollout.rollout(self._layout_models[layout], self._datas[layout], state[runs], ctrl[runs][:, None, :], nstep=1,
-                                  initial_warmstart=warmstart[runs], state=sub_out, sensordata=sensors, skip_checks=True)
-            out[runs] = sub_out
-            self._sensors[runs] = sensors[:, 0]
-
-
 
 
 class _Block:

@@ -12,7 +12,9 @@ Angel & Viola (2018), Section 2.5 (the co-simulation plant this replaces), Secti
 
 from __future__ import annotations
 
+import copy
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import mujoco
@@ -122,8 +124,6 @@ def payload_variant(template: DeltaPlant, payload_kg: float, offset_m: tuple[flo
     Mass, inertia and position of the payload body are set and MuJoCo's derived constants
     recomputed (`mj_setConst`); the result equals the compiled model field for field.
     """
-    import copy
-
     if template.payload_kg <= 0:
         raise ValueError("payload_variant needs a template plant that carries a payload")
     m = copy.copy(template.model)
@@ -369,3 +369,147 @@ class DeltaPlant:
             for i in range(len(self.data.warning))
             if self.data.warning[i].number > 0
         }
+
+
+@dataclass(frozen=True)
+class PlantVariant:
+    """What makes one run's plant differ from the robot's own: the `DeltaPlant` arguments a
+    scenario sets (a payload and shoulder friction)."""
+
+    payload_kg: float = 0.0
+    payload_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    shoulder_viscous_nms: float = 0.0
+    shoulder_coulomb_nm: float = 0.0
+
+
+class PlantBatch:
+    """B plants of one robot stepped together, one control step at a time: one threaded
+    `mujoco.rollout` call per model layout (with or without a payload body) and step.
+
+    Each run has its own model (shared between runs whose `PlantVariant` is the same; a payload is
+    set on a copy by `payload_variant`, not compiled again) and its own full physics state
+    (``mjSTATE_FULLPHYSICS``: time, qpos, qvel, ...), rows of `state`. The solver's warm start is
+    carried per run (this step's acceleration, from the velocity change; the exact one is not
+    among rollout's outputs), so a run does not depend on which thread stepped it before. Loop
+    closure comes from the `framepos` sensors at both ends of every loop (`LOOP_SENSOR_PREFIX`),
+    the positions MuJoCo's constraint rows subtract.
+
+    Parameters
+    ----------
+    geometry, model_dir
+        The robot, as for `DeltaPlant`.
+    variants
+        One per run.
+    threads
+        Rollout threads (0 or 1: the calling thread).
+    """
+
+    def __init__(self, geometry: DeltaGeometry, model_dir: str | Path | None, variants: list[PlantVariant], threads: int = 1):
+        from mujoco import rollout
+
+        self.b = len(variants)
+        self.base = DeltaPlant(geometry, model_dir=model_dir, loop_sensors=True)
+        """The plant of a run without payload or friction: kinematics, shapes and the start state."""
+        base, m = self.base, self.base.model
+        self._models, self._layouts = self._models_of(geometry, model_dir, variants)
+        threads = max(0, int(threads))
+        self._rollout = rollout.Rollout(nthread=threads if threads > 1 else 0)
+        self._datas = {layout: [mujoco.MjData(self._models[idx[0]]) for _ in range(max(1, threads))]
+                       for layout, idx in self._layouts.items()}
+        self._layout_models = {layout: [self._models[i] for i in idx] for layout, idx in self._layouts.items()}
+        self._spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        nstate = mujoco.mj_stateSize(m, self._spec)
+        self._layout_out = {layout: np.empty((len(idx), 1, nstate)) for layout, idx in self._layouts.items()}
+        self._layout_sensors = {layout: np.empty((len(idx), 1, m.nsensordata)) for layout, idx in self._layouts.items()}
+        self._sensors = np.empty((self.b, m.nsensordata))
+        loop = [i for i in range(m.nsensor) if m.sensor(i).name.startswith(LOOP_SENSOR_PREFIX)]
+        self._loop_sensors = slice(int(m.sensor_adr[loop[0]]), int(m.sensor_adr[loop[-1]]) + 3)
+        self.n_loop_sensors = self._loop_sensors.stop - self._loop_sensors.start
+        self.nq = m.nq
+        qpos_at = 1 + np.arange(m.nq)  # FULLPHYSICS: time, qpos, qvel, ...
+        self._qvel_at = 1 + m.nq + np.arange(m.nv)
+        self._alpha_at, self._alpha_dot_at = qpos_at[base.shoulder_qpos], self._qvel_at[base.shoulder_dofs]
+        self.dt_s = base.control_period_s
+        self.state = np.empty((self.b, nstate))
+        """Every run's full physics state, (B, n): ``state[:, 1:1 + nq]`` is qpos."""
+        self._out = np.empty((self.b, 1, nstate))
+        self._warmstart = np.zeros((self.b, m.nv))
+        self._steps = 0
+        self.time_ok = np.ones(self.b, dtype=bool)
+        """Per run, False when MuJoCo reset it during the last step (a bad acceleration)."""
+        self.loop_ends = self._sensors[:, self._loop_sensors]
+        """Both ends of every loop (world frame, m) for the state the last step started from, (B, 6·2·3)."""
+
+    def _models_of(self, geometry: DeltaGeometry, model_dir: str | Path | None, variants: list[PlantVariant]):
+        """A MuJoCo model per run (shared where the variants are equal) and the runs of each layout."""
+        template: DeltaPlant | None = None
+        models: list[mujoco.MjModel] = []
+        cache: dict[PlantVariant, mujoco.MjModel] = {}
+        dofs = self.base.shoulder_dofs  # a payload is a body without joints: the same dofs
+        for v in variants:
+            if v not in cache:
+                if v.payload_kg > 0:
+                    if template is None:
+                        template = DeltaPlant(geometry, model_dir=model_dir, payload_kg=1.0, loop_sensors=True)
+                    model = payload_variant(template, v.payload_kg, v.payload_offset_m)
+                elif v.shoulder_viscous_nms or v.shoulder_coulomb_nm:
+                    model = copy.copy(self.base.model)
+                else:
+                    model = self.base.model
+                model.dof_damping[dofs] += v.shoulder_viscous_nms
+                model.dof_frictionloss[dofs] += v.shoulder_coulomb_nm
+                cache[v] = model
+            models.append(cache[v])
+        layouts: dict[bool, list[int]] = {}
+        for i, v in enumerate(variants):
+            layouts.setdefault(v.payload_kg > 0, []).append(i)
+        return models, {k: np.array(idx) for k, idx in layouts.items()}
+
+    def reset(self, position_m: np.ndarray) -> None:
+        """Every run at rest at platform position p (Σ, m) with every loop closed, no warm start."""
+        base = self.base
+        base.reset(position_m)
+        start = np.empty(self.state.shape[1])
+        mujoco.mj_getState(base.model, base.data, start, self._spec)
+        self.state[:] = start
+        self._warmstart[:] = 0.0
+        self._steps = 0
+        self.time_ok[:] = True
+
+    @property
+    def alpha(self) -> np.ndarray:
+        """Shoulder angles α (rad), (B, 3), a copy."""
+        return self.state[:, self._alpha_at]
+
+    @property
+    def alpha_dot(self) -> np.ndarray:
+        """Shoulder velocities (rad/s), (B, 3), a copy."""
+        return self.state[:, self._alpha_dot_at]
+
+    @property
+    def qpos(self) -> np.ndarray:
+        """Every run's qpos, (B, nq), a view valid until the next step."""
+        return self.state[:, 1:1 + self.nq]
+
+    def step(self, ctrl: np.ndarray) -> None:
+        """Apply each run's motor torques (B, 3; N·m, positive lifting) for one control period."""
+        state, out, warmstart = self.state, self._out, self._warmstart
+        if len(self._layouts) == 1:  # every run has the same layout: no gathering
+            ((layout, runs),) = self._layouts.items()
+            sensors = self._layout_sensors[layout]
+            self._rollout.rollout(self._layout_models[layout], self._datas[layout], state, ctrl[:, None, :], nstep=1,
+                                  initial_warmstart=warmstart, state=out, sensordata=sensors, skip_checks=True)
+            self._sensors[:] = sensors[:, 0]
+        else:
+            for layout, runs in self._layouts.items():
+                sub_out, sensors = self._layout_out[layout], self._layout_sensors[layout]
+                self._rollout.rollout(self._layout_models[layout], self._datas[layout], state[runs], ctrl[runs][:, None, :],
+                                      nstep=1, initial_warmstart=warmstart[runs], state=sub_out, sensordata=sensors,
+                                      skip_checks=True)
+                out[runs] = sub_out
+                self._sensors[runs] = sensors[:, 0]
+        np.subtract(out[:, 0, self._qvel_at], state[:, self._qvel_at], out=warmstart)
+        warmstart *= 1.0 / self.dt_s
+        self._steps += 1
+        self.time_ok = np.abs(out[:, 0, 0] - self._steps * self.dt_s) < 0.5 * self.dt_s
+        self.state, self._out = out[:, 0, :], state[:, None, :]  # ping-pong: the next step reads this one's output

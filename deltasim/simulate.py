@@ -26,7 +26,7 @@ import math
 import platform as _platform
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +47,7 @@ from deltasim.metrics import performance_indexes
 from deltasim.names import Controller, DerivativeInput, GainsPreset, ParametersPreset, VelocitySource
 from deltasim.plant import (
     DeltaPlant,
+    PlantVariant,
     loop_closure_from_violation,
     loop_force_from_efc,
     platform_position_from_pose,
@@ -556,15 +557,20 @@ def controller_identity(config: RunConfig, plant: DeltaPlant | None = None) -> d
     return {"controller_spec": loaded.metadata}
 
 
-def plant_for(scenario: Scenario, geometry: DeltaGeometry = PAPER_GEOMETRY, model_dir: str | Path | None = None) -> DeltaPlant:
-    """The plant a scenario runs on: the robot with the scenario's payload and shoulder friction."""
+def plant_variant(scenario: Scenario) -> PlantVariant:
+    """How a scenario changes the robot's plant: its payload and shoulder friction."""
     payload, friction = scenario.payload, scenario.friction
-    return DeltaPlant(
-        geometry, model_dir=model_dir, payload_kg=scenario.plant_payload_kg,
-        payload_offset_m=tuple(v * 1e-3 for v in payload.com_offset_mm) if payload is not None else (0.0, 0.0, 0.0),  # type: ignore[arg-type]
+    offset = tuple(v * 1e-3 for v in payload.com_offset_mm) if payload is not None else (0.0, 0.0, 0.0)
+    return PlantVariant(
+        payload_kg=scenario.plant_payload_kg, payload_offset_m=offset,  # type: ignore[arg-type]
         shoulder_viscous_nms=friction.viscous_nms if friction is not None else 0.0,
         shoulder_coulomb_nm=friction.coulomb_nm if friction is not None else 0.0,
     )
+
+
+def plant_for(scenario: Scenario, geometry: DeltaGeometry = PAPER_GEOMETRY, model_dir: str | Path | None = None) -> DeltaPlant:
+    """The plant a scenario runs on: the robot with the scenario's payload and shoulder friction."""
+    return DeltaPlant(geometry, model_dir=model_dir, **asdict(plant_variant(scenario)))
 
 
 @np.errstate(over="ignore", invalid="ignore")  # a diverging run's inf/NaN are caught by the block checks

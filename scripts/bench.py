@@ -11,6 +11,9 @@ Prints:
    Python that loads the same model (the plant's default model folder) and calls ``mj_step`` for
    the same number of control steps, and their ratio (wall time, best of --process-repeat);
 6. with --batch: the wall time of the full default robustness batch (24 runs);
+7. campaign throughput: lockstep batches of --lockstep-samples noise samples of T1 (FOPID), in
+   us per run-step against raw mj_step, with 1 and 2 threads, and runs per core-second against one
+   `simulate` per run without a log and against the `deltasim batch` path (log and metrics);
 8. a user's controller and the Gymnasium environment (issue 11), per control step: the loop
    around a trivial plug-in (``tests/plugins/controllers.py:Constant``, the holding torque) next
    to raw physics; ``env.step`` of ``deltasim/DeltaTracking-v0`` with a constant torque action
@@ -25,9 +28,11 @@ Prints:
     against a bare process pool (`ProcessExecutor`) with the same number of worker processes, on
     the same campaign tasks (T1 x FOPID/IOPID x --dask-samples samples in chunks of
     --dask-chunk), side by side; engines started and warmed up outside the timing.
+11. with --campaign: the wall time of ``deltasim campaign examples/campaigns/throughput.toml``
+    (1000 samples x 2 controllers on T1) as a process, against its physics floor.
 
 Usage: python scripts/bench.py [--traj T1] [--ctrl fopid] [--repeat 3] [--process-repeat 5] [--batch] [--jobs 2] [--env-repeat 5] [--no-fmu]
-                               [--dask] [--dask-samples 16] [--dask-chunk 4] [--dask-repeat 3] [--only-dask]
+                               [--dask] [--dask-samples 16] [--dask-chunk 4] [--dask-repeat 3] [--only-dask] [--campaign]
 """
 
 from __future__ import annotations
@@ -193,7 +198,17 @@ def best_wall_s(argv: list[str], repeat: int) -> float:
 
 
 def whole_processes(repeat: int) -> tuple[float, float, float, int]:
-    """(deltasim run process, raw-physics process, empty interpreter) best wall seconds, and the steps."""
+    """(deltasim run process, raw-physics process, empty interpreter) best wall seconds, and the steps.
+
+    deltasim's modules are byte-compiled first, as ``pip install`` does: an editable install run
+    with PYTHONDONTWRITEBYTECODE (set on some machines, this one included) would otherwise compile
+    every module from source at each start, about 0.1 s that an installed deltasim never pays.
+    """
+    import compileall
+
+    import deltasim
+
+    compileall.compile_dir(str(Path(deltasim.__file__).parent), quiet=1)
     from deltasim.plant import DeltaPlant
     from deltasim.resources import model_dir
     from deltasim.simulate import CONTROL_PERIOD_S

@@ -82,3 +82,33 @@ def test_a_payload_variant_is_the_compiled_model_field_for_field():
             value = getattr(compiled, name)
             if isinstance(value, np.ndarray) and value.dtype.kind in "fiu":
                 np.testing.assert_array_equal(getattr(variant, name), value, err_msg=name)
+
+
+def test_a_plant_batch_steps_each_run_as_its_own_plant_does():
+    """PlantBatch (one rollout call per layout and step) against one DeltaPlant per variant, under
+    each plant's holding torque plus a small push, 300 steps: the same qpos to 1e-9 (MuJoCo's own
+    warm start differs from the batch's carried one only at the solver's tolerance, 1e-10)."""
+    from deltasim.plant import PlantBatch, PlantVariant
+
+    variants = [PlantVariant(), PlantVariant(payload_kg=2.0, payload_offset_m=(0.01, 0.0, 0.0)),
+                PlantVariant(shoulder_viscous_nms=0.2, shoulder_coulomb_nm=0.05), PlantVariant()]
+    start = np.array([0.02, -0.01, 0.40])
+    batch = PlantBatch(DeltaPlant().geometry, None, variants, threads=2)
+    batch.reset(start)
+    singles = [DeltaPlant(**{k: getattr(v, k) for k in ("payload_kg", "payload_offset_m", "shoulder_viscous_nms", "shoulder_coulomb_nm")})
+               for v in variants]
+    torque = []
+    for plant in singles:
+        plant.reset(start)
+        torque.append(plant.holding_torque_nm(start) + np.array([0.3, -0.2, 0.1]))
+    torque = np.array(torque)
+    for _ in range(300):
+        batch.step(torque)
+        for plant, tau in zip(singles, torque):
+            plant.step(tau)
+    assert batch.time_ok.all()
+    for r, plant in enumerate(singles):
+        np.testing.assert_allclose(batch.qpos[r], plant.data.qpos, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(batch.alpha[r], plant.alpha_view, rtol=0, atol=1e-9)
+    moved = np.abs(batch.alpha - batch.alpha[0]).max()
+    assert moved > 1e-4  # the variants really differ (payload, friction), so the check can fail

@@ -175,3 +175,24 @@ def test_motor_power_integrates_to_the_mechanisms_energy_change():
     start_energy = float(np.sum(plant.data.energy))
     work = float(np.sum(r.series.motor_power_w) * 1e-3)
     assert work == pytest.approx(end_energy - start_energy, rel=0.01, abs=2e-3)
+
+
+def test_the_plant_owns_the_physics():
+    """No library module steps MuJoCo or holds simulation data but `plant.py` (`DeltaPlant`,
+    `PlantBatch`); the Gymnasium environment's render copy (`MjData` posed, never stepped) is the
+    one other `MjData`. A source scan: a new ``mj_step`` elsewhere fails here."""
+    import ast
+
+    import deltasim
+
+    root = Path(deltasim.__file__).parent
+    physics = {"mj_step", "mj_step1", "mj_step2", "rollout", "Rollout", "MjData"}
+    found = {}
+    for path in sorted(root.rglob("*.py")):
+        nodes = list(ast.walk(ast.parse(path.read_text())))
+        names = {node.attr for node in nodes if isinstance(node, ast.Attribute)} & physics
+        names |= {alias.name for node in nodes if isinstance(node, ast.ImportFrom) for alias in node.names} & physics
+        if names:
+            found[path.relative_to(root).as_posix()] = names
+    assert found.pop("plant.py") >= {"mj_step", "MjData", "rollout"}
+    assert found == {"envs/tracking.py": {"MjData"}}
