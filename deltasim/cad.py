@@ -30,7 +30,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from deltasim.errors import GeometryError, user_file
+from deltasim.config import read_capped
+from deltasim.errors import GeometryError
 
 MAX_MESH_BYTES = 64 * 2**20
 """Largest mesh file read (64 MiB, about 1.3 million triangles in binary STL): checked before reading."""
@@ -99,14 +100,7 @@ def read_mesh(source: LinkSource) -> tuple[trimesh.Trimesh, str]:
     suffix = source.path.suffix.lower()
     if suffix not in MESH_SUFFIXES:
         raise GeometryError(f"{name}: a mesh must be an STL or OBJ file (.stl, .obj), got {suffix or 'no suffix'!r}")
-    with user_file(source.path, "read"):
-        size = source.path.stat().st_size
-        if size > MAX_MESH_BYTES:
-            raise GeometryError(f"{name}: {size} bytes is larger than the {MAX_MESH_BYTES} bytes a mesh may be")
-        with open(source.path, "rb") as f:
-            data = f.read(MAX_MESH_BYTES + 1)
-    if len(data) > MAX_MESH_BYTES:  # grew while being read
-        raise GeometryError(f"{name}: larger than the {MAX_MESH_BYTES} bytes a mesh may be")
+    data = read_capped(source.path, MAX_MESH_BYTES, "mesh", GeometryError)
     try:
         mesh = trimesh.load(io.BytesIO(data), file_type=MESH_SUFFIXES[suffix], force="mesh", process=True)
     except Exception as exc:  # a third-party parser: any failure means the file is not a mesh it can read

@@ -28,6 +28,32 @@ MAX_JSON_FILE_BYTES = 64 * 1024 * 1024
 """Largest JSON input file read (a trajectory of 10⁵ waypoints takes about 2 MB)."""
 
 
+def read_capped(path: str | os.PathLike, cap_bytes: int, what: str, error: type[Exception]) -> bytes:
+    """The bytes of the input file `path`, at most `cap_bytes`; every way it can be bad is one `error` naming it.
+
+    `what` names the file's kind in messages (``"mesh"``). A folder, a missing or unreadable file,
+    a symlink loop and a file over the cap each say so. The size is checked before the file is
+    read (cheap limits first), and no more than the cap is ever read (a file that grows, or
+    ``/dev/zero``, is caught too).
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise error(f"{what} {path} is a folder, not a file")
+    try:
+        size = path.stat().st_size
+        if size <= cap_bytes:
+            with open(path, "rb") as f:
+                data = f.read(cap_bytes + 1)
+    except OSError as exc:
+        hint = " (a symbolic link loop)" if exc.errno == errno.ELOOP else ""
+        raise error(f"cannot read {what} {path}: {exc.strerror or exc}{hint}") from None
+    if size > cap_bytes:
+        raise error(f"{what} {path}: {size} bytes is larger than the {cap_bytes} bytes a {what} may be")
+    if len(data) > cap_bytes:  # grew while being read, or a device
+        raise error(f"{what} {path}: larger than the {cap_bytes} bytes a {what} may be")
+    return data
+
+
 def read_json_file(path: str | os.PathLike, what: str, error: type[Exception]) -> Any:
     """The parsed contents of the JSON file `path`; every way it can be bad is one `error` naming it.
 
@@ -36,17 +62,7 @@ def read_json_file(path: str | os.PathLike, what: str, error: type[Exception]) -
     JSON nested too deeply for the parser (``[[[[...]]]]``: Python's RecursionError) each say so.
     The size is checked before the file is read, and no more than the limit is ever read.
     """
-    path = Path(path)
-    try:
-        if path.is_dir():
-            raise error(f"{what} {path} is a folder, not a file")
-        with open(path, "rb") as f:
-            data = f.read(MAX_JSON_FILE_BYTES + 1)
-    except OSError as exc:
-        hint = " (a symbolic link loop)" if exc.errno == errno.ELOOP else ""
-        raise error(f"cannot read {what} {path}: {exc.strerror or exc}{hint}") from None
-    if len(data) > MAX_JSON_FILE_BYTES:
-        raise error(f"{what} {path} is larger than {MAX_JSON_FILE_BYTES >> 20} MiB; deltasim reads JSON files up to that size")
+    data = read_capped(path, MAX_JSON_FILE_BYTES, what, error)
     try:
         return json.loads(data.decode("utf-8"))
     except UnicodeDecodeError as exc:

@@ -962,6 +962,7 @@ def identify(
     iv_iterations: int = IV_MAX_ITERATIONS,
     iv_tolerance: float = IV_TOLERANCE,
     geometry: DeltaGeometry | None = None,
+    robot_dir: str | Path | None = None,
 ) -> IdentificationResult:
     """Identify `model` on one or several logs, validate on others; eq. (16)-(22), IDIM-LS/WLS/IV.
 
@@ -969,7 +970,9 @@ def identify(
     sequence). Every log must come from the same robot and control rate; the filter's defaults are
     chosen from the lowest closed-loop bandwidth of the identification logs' controllers and used
     for every log. The robot's geometry is the logs' (their metadata); `geometry`, if given, must
-    be the same.
+    be the same. `robot_dir`, if given, is the robot folder the logs were made on (checked against
+    the hash they record, `robot.robot_of_run`): the truth column's folder when the logs' own
+    record does not locate it.
 
     Raises
     ------
@@ -994,6 +997,15 @@ def identify(
         raise IdentificationError(f"{drives[0].source} was logged on another robot than the geometry given "
                                   f"(differs in {', '.join(k for k, v in geometry.to_dict().items() if drives[0].geometry.to_dict().get(k) != v)})")
     geometry = drives[0].geometry
+    recorded_dir = drives[0].robot.get("path")
+    if robot_dir is not None:
+        from deltasim.robot import robot_of_run
+
+        for d in drives + vdrives:
+            folder = robot_of_run({"robot": d.robot}, robot_dir, where=d.source)
+            if folder.geometry != geometry:
+                raise IdentificationError(f"{d.source} was logged on another geometry than the robot in {robot_dir}")
+        recorded_dir = str(robot_dir)
     dyn = make_model(model, geometry, friction)
     p = len(dyn.parameter_names)
     resolved = resolve_filter(filter, drives)
@@ -1051,7 +1063,7 @@ def identify(
         identification=tuple(_fit(dyn, theta, d, o) for d, o in zip(data, observations)),
         validation=tuple(_fit(dyn, theta, d) for d in vdata),
         filter=resolved, equations=int(obs.regressor.shape[0] * 3),
-        residual_std_nm=np.sqrt(np.mean(residual**2, axis=0)), geometry=geometry, robot_dir=drives[0].robot.get("path"),
+        residual_std_nm=np.sqrt(np.mean(residual**2, axis=0)), geometry=geometry, robot_dir=recorded_dir,
         iv_iterations=tuple(history), iv_settled=settled, forgetting=float(forgetting), initial_covariance=float(initial_covariance),
     )
 

@@ -78,6 +78,9 @@ def _payload_inertia(mass_kg: float) -> list[float]:
     return [mass_kg * (3 * r * r + h * h) / 12, mass_kg * (3 * r * r + h * h) / 12, mass_kg * r * r / 2]
 
 
+_STATE_KIND = mujoco.mjtState.mjSTATE_INTEGRATION
+"""What `DeltaPlant.get_state` copies: MuJoCo's integration state (time, qpos, qvel, act, warm start, ...)."""
+
 LOOP_SENSOR_PREFIX = "loop_"
 """Name prefix of the optional `framepos` sensors of the loops' two ends (``loop_rod1a_end``,
 ``loop_platform_joint1a``, ...): MuJoCo's own positions of what each connect constraint ties."""
@@ -313,6 +316,42 @@ class DeltaPlant:
     def physics_was_reset(self) -> bool:
         """True once MuJoCo has reset the simulation after a bad acceleration (an instability)."""
         return self.data.warning[self._bad_qacc].number > 0
+
+    def bad_acceleration_resets(self) -> int:
+        """How many times MuJoCo has reset the simulation after a bad acceleration."""
+        return int(self.data.warning[self._bad_qacc].number)
+
+    def loop_rows(self) -> tuple[np.ndarray, np.ndarray, bool]:
+        """(violation (m), force (N), moved) of the loops' constraint rows MuJoCo computed during the
+        last step (for the state it started from). While no joint is at a stop these are the
+        zero-copy views `loop_violation_view`, `loop_force_view`; a stop's rows move MuJoCo's
+        arrays (``moved``), and then they are fresh slices, valid until the next step."""
+        d = self.data
+        if d.nefc == self.free_constraint_rows:
+            return self.loop_violation_view, self.loop_force_view, False
+        n = self.loop_violation_view.size
+        return d.efc_pos[:n], d.efc_force[:n], True
+
+    def loop_closure_now_m(self) -> float:
+        """Largest loop opening (m) of the current state (MuJoCo's position stage, computed now)."""
+        mujoco.mj_fwdPosition(self.model, self.data)
+        return float(loop_closure_from_violation(self.data.efc_pos[: self.loop_violation_view.size]))
+
+    def get_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(MuJoCo's integration state, its warning counts): everything `set_state` needs to come back here."""
+        buffer = np.empty(mujoco.mj_stateSize(self.model, _STATE_KIND))
+        mujoco.mj_getState(self.model, self.data, buffer, _STATE_KIND)
+        return buffer, np.array([w.number for w in self.data.warning], dtype=np.int64)
+
+    def state_size(self) -> int:
+        """Length of `get_state`'s integration state (it depends on the model)."""
+        return int(mujoco.mj_stateSize(self.model, _STATE_KIND))
+
+    def set_state(self, state: np.ndarray, warnings: np.ndarray) -> None:
+        """Go back (or forward) to a state from `get_state`."""
+        mujoco.mj_setState(self.model, self.data, state, _STATE_KIND)
+        for w, count in zip(self.data.warning, warnings.tolist()):
+            w.number = count
 
     # -- diagnostics -----------------------------------------------------------------------------
     def holding_torque_nm(self, position_m: np.ndarray) -> np.ndarray:

@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from deltasim.config import read_capped
 from deltasim.errors import FileAccessError, GeometryError, LogError, WorkspaceError, user_file
 from deltasim.geometry import GRAVITY_M_S2, PAPER_GEOMETRY, DeltaGeometry
 from deltasim.kinematics import DEFAULT_MIN_CHAIN_MARGIN, DeltaKinematics, arm_rotation, format_mm
@@ -123,18 +124,6 @@ def _strip_comments(value: Any) -> Any:
     return value
 
 
-def _read_capped(path: Path, cap: int, what: str) -> bytes:
-    with user_file(path, "read"):
-        size = path.stat().st_size
-        if size > cap:
-            raise GeometryError(f"{path}: {size} bytes is larger than the {cap} bytes a {what} may be")
-        with open(path, "rb") as f:
-            data = f.read(cap + 1)
-    if len(data) > cap:
-        raise GeometryError(f"{path}: larger than the {cap} bytes a {what} may be")
-    return data
-
-
 def _inside(folder: Path, relative: Any, where: str) -> Path:
     """`relative` (a path written in a description) resolved against `folder`; it must stay inside it."""
     if not isinstance(relative, str) or not relative:
@@ -164,7 +153,7 @@ def load_description(path: str | os.PathLike) -> RobotDescription:
     path = Path(path)
     if path.is_dir():
         raise GeometryError(f"{path} is a folder; a robot description is a JSON file (docs/robots.md)")
-    data = _read_capped(path, MAX_DESCRIPTION_BYTES, "robot description")
+    data = read_capped(path, MAX_DESCRIPTION_BYTES, "robot description", GeometryError)
     try:
         document = json.loads(data.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -207,7 +196,7 @@ def description_from_document(document: Any, folder: str | os.PathLike, default_
     if "notes" in document:
         notes_path = _inside(folder, document["notes"], "'notes'")
         try:
-            notes = _read_capped(notes_path, MAX_NOTES_BYTES, "notes file").decode("utf-8")
+            notes = read_capped(notes_path, MAX_NOTES_BYTES, "notes file", GeometryError).decode("utf-8")
         except UnicodeDecodeError:
             raise GeometryError(f"'notes': {document['notes']} is not UTF-8 text") from None
     fields = document.get("geometry", {})
@@ -618,7 +607,7 @@ class WrittenRobot:
 
 def _existing_hash(folder: Path) -> str | None:
     try:
-        doc = json.loads(_read_capped(folder / IDENTITY_FILE, MAX_DESCRIPTION_BYTES, IDENTITY_FILE))
+        doc = json.loads(read_capped(folder / IDENTITY_FILE, MAX_DESCRIPTION_BYTES, IDENTITY_FILE, GeometryError))
         return str(doc["hash"]) if isinstance(doc, dict) and "hash" in doc else None
     except (FileAccessError, GeometryError, ValueError, RecursionError):
         return None
@@ -732,7 +721,7 @@ def load_robot_folder(path: str | os.PathLike) -> RobotFolder:
     if not (folder / IDENTITY_FILE).is_file():
         raise GeometryError(f"{folder}: not a robot folder (no {IDENTITY_FILE}; build one with 'deltasim model --geometry ROBOT.json --out DIR')")
     try:
-        identity = json.loads(_read_capped(folder / IDENTITY_FILE, MAX_DESCRIPTION_BYTES, IDENTITY_FILE).decode("utf-8"))
+        identity = json.loads(read_capped(folder / IDENTITY_FILE, MAX_DESCRIPTION_BYTES, IDENTITY_FILE, GeometryError).decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise GeometryError(f"{folder / IDENTITY_FILE}: not valid JSON: {exc}") from None
     except RecursionError:

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from deltasim.config import read_capped
 from deltasim.effects import (
     EFFECTS,
     ActuatorLimits,
@@ -49,7 +50,7 @@ from deltasim.effects import (
     SensorNoise,
     TorqueDisturbance,
 )
-from deltasim.errors import ConfigError, user_file
+from deltasim.errors import ConfigError
 from deltasim.names import Condition, VelocitySource
 
 if TYPE_CHECKING:
@@ -271,13 +272,9 @@ def compose(spec: str) -> Scenario:
 def load_scenario(path: str | Path) -> Scenario:
     """A scenario file (JSON, see the module docstring); its ``name`` defaults to the file's stem."""
     path = Path(path)
-    with user_file(path, "read the scenario file"):
-        size = path.stat().st_size
-        if size > MAX_SCENARIO_FILE_BYTES:
-            raise ConfigError(f"{path}: {size} bytes is too large for a scenario file (at most {MAX_SCENARIO_FILE_BYTES})")
-        text = path.read_text()
+    raw = read_capped(path, MAX_SCENARIO_FILE_BYTES, "scenario file", ConfigError)
     try:
-        data = json.loads(text, parse_constant=_reject_constant)
+        data = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
     except (json.JSONDecodeError, RecursionError, ValueError) as exc:
         raise ConfigError(f"{path}: not a scenario file: {str(exc).splitlines()[0]}") from None
     if isinstance(data, dict) and "name" not in data:

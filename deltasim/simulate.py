@@ -291,9 +291,8 @@ class _Recorder:
         self._pose = pose
         self._violation = np.empty((n, plant.loop_violation_view.size))
         self._force = np.empty((n, plant.loop_force_view.size))
-        self._violation_v, self._force_v = plant.loop_violation_view, plant.loop_force_view
+        self._loop_rows = plant.loop_rows
         self._xpos_v, self._xquat_v = plant.body_xpos_view, plant.body_xquat_view
-        self._data, self._free_rows = plant.data, plant.free_constraint_rows
         # /tf is sampled on the first step of each 1/rate interval: every `pose_every` steps.
         self.pose_every = max(1, int(round(1.0 / (scene.rate_hz * dt_s)))) if scene is not None else n + 1
         self.body_poses = BodyPoses(np.full((n, *plant.body_xpos_view.shape), np.nan),
@@ -311,17 +310,11 @@ class _Recorder:
         if self._keep_measurement:
             self._measured[k] = measured
             self._measured_dot[k] = measured_dot
-        if self._data.nefc == self._free_rows:
-            self._violation[k] = self._violation_v
-            self._force[k] = self._force_v
-        else:  # a stop's rows moved MuJoCo's constraint arrays: read them afresh
-            n = self._violation_v.size
-            self._violation[k] = self._data.efc_pos[:n]
-            self._force[k] = self._data.efc_force[:n]
+        self._violation[k], self._force[k], moved = self._loop_rows()
         if k % self.pose_every == 0:
             self.body_poses.xpos_m[k] = self._xpos_v
             self.body_poses.xquat[k] = self._xquat_v
-        if self._data.nefc != self._free_rows or self._at_stops:
+        if moved or self._at_stops:
             self._note_stops(k)
         if k + 1 - self.block_start >= BLOCK_STEPS:
             self.finish_block(k + 1)

@@ -376,6 +376,10 @@ def test_cli_refuses_to_stack_logs_of_another_robot_or_rate(logs, tmp_path, caps
         assert main(["identify", str(logs["T1"]), str(second), "--method", "ls", "--out", str(tmp_path / "p.json")]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and says in err and "Traceback" not in err
+    # --robot names a folder that is not a robot folder: one line, nothing written
+    assert main(["identify", str(logs["T1"]), "--method", "ls", "--robot", str(tmp_path), "--out", str(tmp_path / "p.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(tmp_path) in err and not (tmp_path / "p.json").exists()
 
 
 def test_a_log_on_another_robot_is_checked_against_its_own_folder(logs, tmp_path):
@@ -402,6 +406,18 @@ def test_a_log_on_another_robot_is_checked_against_its_own_folder(logs, tmp_path
     assert f"{truth[2]:14.6g}" in table and "—" not in table
     with pytest.raises(IdentificationError, match="different robots"):
         identify([log, logs["T1"]], method="ls")
+    # moved: the log's recorded folder is gone, so no truth column, until --robot says where it is
+    import shutil
+
+    from deltasim.errors import LogError
+
+    moved = tmp_path / "moved"
+    shutil.copytree(folder.path, moved)
+    shutil.rmtree(folder.path)
+    assert "—" in format_estimates(identify(log, method="wls"))
+    assert f"{truth[2]:14.6g}" in format_estimates(identify(log, method="wls", robot_dir=moved))
+    with pytest.raises(LogError, match="was made on robot"):
+        identify(log, method="wls", robot_dir=robot_folder(None).path)
 
 
 def test_cli_identify_writes_a_parameter_file_the_ctc_law_reads(logs, tmp_path, capsys):

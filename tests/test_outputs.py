@@ -6,6 +6,7 @@ import math
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -176,3 +177,27 @@ def test_a_complete_run_is_replaced_only_by_the_same_settings(tmp_path):
     other = run_settings(RunConfig(SHORT, scenario=compose("payload").with_parameters(payload={"mass_kg": 5.0})))
     with pytest.raises(OutputError, match=r"scenario\.payload\.mass_kg: 10\.0 there, 5\.0 now.*use another --out"):
         check_replaceable(files, other)
+
+
+def test_input_files_are_read_capped_with_the_cheap_limit_first(tmp_path):
+    """`config.read_capped`, the one reader of capped input files (JSON inputs, robot descriptions,
+    meshes, scenario and campaign specs, controller files, FMU manifests): each bad case is one
+    error naming the file, and no more than the cap is ever read."""
+    from deltasim.config import read_capped
+
+    small = tmp_path / "small.json"
+    small.write_bytes(b"x" * 100)
+    assert read_capped(small, 100, "spec", ConfigError) == b"x" * 100
+    with pytest.raises(ConfigError, match=rf"^spec {small}: 100 bytes is larger than the 99 bytes a spec may be$"):
+        read_capped(small, 99, "spec", ConfigError)
+    with pytest.raises(ConfigError, match=rf"^spec {tmp_path} is a folder, not a file$"):
+        read_capped(tmp_path, 99, "spec", ConfigError)
+    with pytest.raises(ConfigError, match=rf"^cannot read spec {tmp_path / 'none'}: No such file"):
+        read_capped(tmp_path / "none", 99, "spec", ConfigError)
+    loop = tmp_path / "loop"
+    loop.symlink_to(loop)
+    with pytest.raises(ConfigError, match=r"\(a symbolic link loop\)$"):
+        read_capped(loop, 99, "spec", ConfigError)
+    if Path("/dev/zero").exists():  # size 0 by stat, endless by read: caught by reading at most cap + 1 bytes
+        with pytest.raises(ConfigError, match="larger than the 4096 bytes a spec may be"):
+            read_capped("/dev/zero", 4096, "spec", ConfigError)

@@ -115,3 +115,43 @@ def test_a_named_trajectory_outside_a_small_robots_workspace_fails_up_front(tmp_
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "waypoint" in err and "outside the workspace" in err
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())  # nothing simulated, nothing written
+
+
+def test_a_campaign_on_another_robot(industrial, tmp_path, capsys):
+    """campaign.robot (relative to the spec) or --robot: every run on that folder with its own
+    physical model, the robot's hash in the spec's fingerprint; a named trajectory outside its
+    workspace, or a folder that is not a robot's, is one line naming the key."""
+    import json
+
+    pytest.importorskip("pyarrow")
+    pytest.importorskip("distributed")
+    from deltasim.campaign.run import plan_tasks, run_chunk
+    from deltasim.campaign.spec import load_spec
+    from deltasim.cli import main
+
+    spec = _probe(industrial)
+    (tmp_path / "probe.json").write_text(json.dumps({"name": "probe", "waypoints_mm": [list(np.array(w) * 1e3) for w in spec.waypoints_m],
+                                                     "speed_mm_s": spec.speed_m_s * 1e3}))
+    text = ('[campaign]\nsamples = 2\ntrajectories = ["probe.json"]\ncontrollers = ["iopid"]\nrobot = "{robot}"\n'
+            "[parameters]\npayload.mass_kg = { uniform = [0, 5] }\n")
+    path = tmp_path / "robot.toml"
+    path.write_text(text.replace("{robot}", str(industrial.path)))
+    on_robot = load_spec(path)
+    assert on_robot.robot_dir == str(industrial.path) and on_robot.parameters_source == "robot"
+    assert dict(on_robot.file_hashes)["robot"] == industrial.hash
+    (task,) = plan_tasks(on_robot)
+    assert all(c.robot_dir == str(industrial.path) and c.geometry == industrial.geometry for c in task.configs)
+    result = run_chunk(task)
+    assert [r["status"] for r in result.rows] == ["ok", "ok"]
+    # --robot in place of the key: the same spec; without either, the authors' delta, whose workspace the probe leaves
+    path.write_text(text.replace('robot = "{robot}"\n', ""))
+    assert load_spec(path, industrial.path).fingerprint == on_robot.fingerprint
+    with pytest.raises(ConfigError, match=r"campaign\.trajectories: .*outside the workspace"):
+        load_spec(path)
+    path.write_text(text.replace("probe.json", "T1").replace("{robot}", str(industrial.path)))
+    assert main(["campaign", str(path), "--out", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err
+    assert "campaign.trajectories" in err and "outside the workspace" in err and err.count("\n") == 1
+    path.write_text(text.replace("{robot}", str(tmp_path)))
+    assert main(["campaign", str(path), "--out", str(tmp_path / "c")]) == 2
+    assert "campaign.robot" in capsys.readouterr().err

@@ -178,15 +178,17 @@ def test_motor_power_integrates_to_the_mechanisms_energy_change():
 
 
 def test_the_plant_owns_the_physics():
-    """No library module steps MuJoCo or holds simulation data but `plant.py` (`DeltaPlant`,
-    `PlantBatch`); the Gymnasium environment's render copy (`MjData` posed, never stepped) is the
-    one other `MjData`. A source scan: a new ``mj_step`` elsewhere fails here."""
+    """No library module steps MuJoCo, reads its constraint rows or copies its state,
+    but `plant.py` (`DeltaPlant`, `PlantBatch`); the Gymnasium environment's render copy (an
+    `MjData` posed by `mj_forward`, never stepped) is the one other. A source scan: a new
+    ``mj_step`` or ``data.efc_pos`` elsewhere fails here. (Rendering reads `plant.data`.)"""
     import ast
 
     import deltasim
 
     root = Path(deltasim.__file__).parent
-    physics = {"mj_step", "mj_step1", "mj_step2", "rollout", "Rollout", "MjData"}
+    physics = {"mj_step", "mj_step1", "mj_step2", "rollout", "Rollout", "MjData", "mj_forward", "mj_fwdPosition",
+               "mj_getState", "mj_setState", "efc_pos", "efc_force", "nefc"}
     found = {}
     for path in sorted(root.rglob("*.py")):
         nodes = list(ast.walk(ast.parse(path.read_text())))
@@ -195,4 +197,4 @@ def test_the_plant_owns_the_physics():
         if names:
             found[path.relative_to(root).as_posix()] = names
     assert found.pop("plant.py") >= {"mj_step", "MjData", "rollout"}
-    assert found == {"envs/tracking.py": {"MjData"}}
+    assert found == {"envs/tracking.py": {"MjData", "mj_forward"}}

@@ -51,6 +51,7 @@ from deltasim.errors import ConfigError, DeltaSimError, user_file
 from deltasim.executors import Executor
 from deltasim.metrics import INDEXES
 from deltasim.outputs import OutputLock, inside, partial_path, publishing, remove_quietly, safe_label, write_bytes, write_json, write_text
+from deltasim.robot import robot_folder
 from deltasim.simulate import RunConfig
 
 __all__ = [
@@ -176,13 +177,14 @@ def _row(sample: int, seed: int, trajectory: str, controller: str, values: dict,
 def plan_tasks(spec: CampaignSpec, samples: Sequence[Sample] | None = None, keep_logs: bool = False) -> list[ChunkTask]:
     """Every task of `spec`, chunk by chunk (each chunk's trajectories x controllers together)."""
     samples = list(samples) if samples is not None else draw_samples(spec)
+    robot = robot_folder(spec.robot_dir)  # read and hashed once, not per run
     tasks = []
     for k, start in enumerate(range(0, len(samples), spec.chunk_size)):
         chunk = samples[start:start + spec.chunk_size]
         for t, trajectory in enumerate(spec.trajectories):
             for c, (controller, label) in enumerate(zip(spec.controllers, spec.controller_labels)):
                 configs = tuple(
-                    RunConfig(trajectory=trajectory, controller=controller, gains_source=spec.gains_source,
+                    RunConfig.on_robot(robot, trajectory=trajectory, controller=controller, gains_source=spec.gains_source,
                               parameters_source=spec.parameters_source, scenario=s.scenario, seed=s.seed,
                               fopid_derivative=spec.fopid_derivative, controller_args=spec.controller_args)
                     for s in chunk)
@@ -197,7 +199,7 @@ def describe(spec: CampaignSpec) -> dict:
     return {
         "name": spec.name, "samples": spec.samples, "seed": spec.seed, "fingerprint": spec.fingerprint,
         "trajectories": [t.name for t in spec.trajectories], "controllers": list(spec.controller_labels),
-        "compare": list(spec.compare) if spec.compare else None,
+        "compare": list(spec.compare) if spec.compare else None, "robot": spec.robot_dir,
         "parameters": {p.key: {"distribution": p.distribution.describe(), "type": p.distribution.value_type}
                        for p in spec.varied if p.distribution is not None},
         "fixed": {p.key: list(p.value) if isinstance(p.value, tuple) else p.value for p in spec.fixed},

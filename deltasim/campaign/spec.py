@@ -45,8 +45,9 @@ from pathlib import Path
 from typing import Any
 
 from deltasim.campaign.sampling import Distribution, parse_distribution, sample_scenario
+from deltasim.config import read_capped
 from deltasim.effects import EFFECTS
-from deltasim.errors import ConfigError, DeltaSimError, user_file
+from deltasim.errors import ConfigError, DeltaSimError
 from deltasim.names import Controller, DerivativeInput, GainsPreset, ParametersPreset, TrajectoryName
 from deltasim.scenarios import NAME_PATTERN, Scenario
 from deltasim.trajectory import TrajectorySpec
@@ -54,7 +55,7 @@ from deltasim.trajectory import TrajectorySpec
 __all__ = ["CAMPAIGN_KEYS", "DEFAULT_CHUNK_SIZE", "CampaignSpec", "Parameter", "load_spec", "parse_spec"]
 
 CAMPAIGN_KEYS = ("name", "samples", "seed", "trajectories", "controllers", "controller_args", "gains", "model",
-                 "fopid_derivative", "compare", "chunk_size")
+                 "fopid_derivative", "compare", "chunk_size", "robot")
 """The keys of the ``[campaign]`` table."""
 TABLES = ("campaign", "scenario", "parameters")
 DEFAULT_CHUNK_SIZE = 32
@@ -111,7 +112,9 @@ class CampaignSpec:
     where: str = "campaign spec"
     """What error messages call the spec (its file)."""
     file_hashes: tuple[tuple[str, str], ...] = ()
-    """SHA-256 of the files the spec names (plug-ins, gains, parameters), by what names them."""
+    """SHA-256 of the files the spec names (plug-ins, gains, parameters, the robot folder), by what names them."""
+    robot_dir: str | None = None
+    """The robot folder the runs are on (None: the authors' delta)."""
 
     @property
     def fixed_values(self) -> dict[str, Any]:
@@ -155,19 +158,18 @@ class CampaignSpec:
         return hashlib.sha256(text.encode()).hexdigest()
 
 
-def load_spec(path: str | Path) -> CampaignSpec:
-    """Read and check a campaign spec file (TOML); every error is a one-line `ConfigError`."""
+def load_spec(path: str | Path, robot_dir: str | Path | None = None) -> CampaignSpec:
+    """Read and check a campaign spec file (TOML); every error is a one-line `ConfigError`.
+
+    `robot_dir` (``--robot``), if given, is the robot folder in place of the spec's ``robot``.
+    """
     path = Path(path)
-    with user_file(path, "read the campaign spec"):
-        size = path.stat().st_size
-        if size > MAX_SPEC_BYTES:
-            raise ConfigError(f"{path}: {size} bytes is too large for a campaign spec (at most {MAX_SPEC_BYTES})")
-        raw = path.read_bytes()
+    raw = read_capped(path, MAX_SPEC_BYTES, "campaign spec", ConfigError)
     try:
         data = tomllib.loads(raw.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: not a TOML file: {str(exc).splitlines()[0]}") from None
-    return parse_spec(data, where=str(path), base_dir=path.parent, default_name=path.stem)
+    return parse_spec(data, where=str(path), base_dir=path.parent, default_name=path.stem, robot_dir=robot_dir)
 
 
 def _name_from(stem: str) -> str:
@@ -175,10 +177,12 @@ def _name_from(stem: str) -> str:
     return cleaned or "campaign"
 
 
-def parse_spec(data: dict, where: str = "campaign spec", base_dir: str | Path = ".", default_name: str = "campaign") -> CampaignSpec:
+def parse_spec(data: dict, where: str = "campaign spec", base_dir: str | Path = ".", default_name: str = "campaign",
+               robot_dir: str | Path | None = None) -> CampaignSpec:
     """Check a spec's tables (as `tomllib` gives them) and build the `CampaignSpec`.
 
-    Relative trajectory, plug-in, gains and parameter files are resolved against `base_dir`.
+    Relative trajectory, plug-in, gains and parameter files and the robot folder are resolved
+    against `base_dir`; `robot_dir` (resolved as given) replaces the spec's ``robot``.
     """
     base = Path(base_dir)
     if not isinstance(data, dict):
@@ -202,13 +206,15 @@ def parse_spec(data: dict, where: str = "campaign spec", base_dir: str | Path = 
         raise ConfigError(f"{where}: campaign.fopid_derivative must be one of {DerivativeInput.listing()}, got {fopid_derivative!r}")
 
     hashes: dict[str, str] = {}
-    trajectories = _trajectories(where, campaign, base)
+    robot = _robot(where, campaign, base, robot_dir, hashes)
+    trajectories = _trajectories(where, campaign, base, robot.geometry)
     controllers = _controllers(where, campaign, base, hashes)
     controller_args = campaign.get("controller_args", {})
     if not isinstance(controller_args, dict):
         raise ConfigError(f"{where}: campaign.controller_args must be a table of keyword arguments, got {controller_args!r}")
     gains = _source(where, "campaign.gains", campaign.get("gains", GainsPreset.PAPER.value), GainsPreset.values(), base, hashes)
-    model = _source(where, "campaign.model", campaign.get("model", ParametersPreset.AUTHORS.value), ParametersPreset.values(), base, hashes)
+    default_model = ParametersPreset.ROBOT.value if robot_dir_of(robot) else ParametersPreset.AUTHORS.value  # the authors' θ is their robot's
+    model = _source(where, "campaign.model", campaign.get("model", default_model), ParametersPreset.values(), base, hashes)
     labels = _labels(controllers)
     compare = _compare(where, campaign.get("compare"), labels)
 
@@ -218,9 +224,9 @@ def parse_spec(data: dict, where: str = "campaign spec", base_dir: str | Path = 
         name=name, samples=samples, seed=seed, trajectories=trajectories, controllers=controllers, scenario=scenario,
         fixed=fixed, varied=varied, controller_args=json.dumps(controller_args, sort_keys=True), gains_source=gains,
         parameters_source=model, fopid_derivative=fopid_derivative, compare=compare, chunk_size=chunk_size, where=where,
-        file_hashes=tuple(sorted(hashes.items())),
+        file_hashes=tuple(sorted(hashes.items())), robot_dir=robot_dir_of(robot),
     )
-    _check_runs_can_start(spec)
+    _check_runs_can_start(spec, robot)
     from deltasim.campaign.sampling import draw_samples
 
     draw_samples(spec)  # every draw against its effect's checks, before anything starts
@@ -273,14 +279,37 @@ def _sha256(path: str) -> str:
         return ""  # the loader says what is wrong with it
 
 
-def _trajectories(where: str, campaign: dict, base: Path) -> tuple[TrajectorySpec, ...]:
-    from deltasim.geometry import PAPER_GEOMETRY
+def _robot(where: str, campaign: dict, base: Path, robot_dir: str | Path | None, hashes: dict[str, str]):
+    """The robot folder of the runs: `robot_dir`, the spec's ``robot`` (relative to the spec), or the authors' delta."""
+    from deltasim.robot import robot_folder
+
+    text = campaign.get("robot")
+    if text is not None and not (isinstance(text, str) and text):
+        raise ConfigError(f"{where}: campaign.robot must be the path of a robot folder (deltasim model --geometry ... --out DIR), got {text!r}")
+    path = Path(robot_dir) if robot_dir is not None else (_relative_to(base, text) if text is not None else None)
+    try:
+        folder = robot_folder(path)
+    except DeltaSimError as exc:
+        raise ConfigError(f"{where}: {'--robot' if robot_dir is not None else 'campaign.robot'}: {str(exc).splitlines()[0]}") from None
+    if robot_dir_of(folder):
+        hashes["robot"] = folder.hash
+    return folder
+
+
+def robot_dir_of(folder) -> str | None:
+    """A robot folder as a `RunConfig.robot_dir`: None for the authors' delta."""
+    from deltasim.robot import is_authors_robot
+
+    return None if is_authors_robot(folder) else str(folder.path)
+
+
+def _trajectories(where: str, campaign: dict, base: Path, geometry) -> tuple[TrajectorySpec, ...]:
     from deltasim.kinematics import DeltaKinematics
     from deltasim.trajectory import resolve_trajectory
 
     if "trajectories" not in campaign:
         raise ConfigError(f"{where}: campaign.trajectories is missing ({TrajectoryName.listing()} or trajectory JSON files)")
-    kinematics = DeltaKinematics(PAPER_GEOMETRY)
+    kinematics = DeltaKinematics(geometry)  # named trajectories must fit the robot's workspace
     out = []
     for text in _names(where, "campaign.trajectories", campaign["trajectories"]):
         named = TrajectoryName.has(text.upper())
@@ -421,13 +450,13 @@ def _distribution(where: str, key: str, value: dict, scenario: Scenario) -> Dist
     return distribution
 
 
-def _check_runs_can_start(spec: CampaignSpec) -> None:
+def _check_runs_can_start(spec: CampaignSpec, robot) -> None:
     """Load the gains, plug-ins and CTC parameters once, as every run would (`batch_configs`' checks)."""
     from deltasim.batch import batch_configs
 
     try:
         batch_configs(spec.trajectories, spec.controllers, [spec.scenario], gains_source=spec.gains_source,
                       parameters_source=spec.parameters_source, fopid_derivative=spec.fopid_derivative,
-                      controller_args=spec.controller_args)
+                      controller_args=spec.controller_args, robot=robot)
     except DeltaSimError as exc:
         raise ConfigError(f"{spec.where}: {str(exc).splitlines()[0]}") from None

@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from deltasim.cli.common import ExitCode, positive_int
+from deltasim.cli.common import ExitCode, add_robot_argument, positive_int
 
 
 def add_parser(sub) -> None:
@@ -34,6 +34,7 @@ def add_parser(sub) -> None:
     p.add_argument("--report-only", type=Path, metavar="DIR", help="regenerate DIR/report.md and its figures from DIR's table")
     p.add_argument("--no-figures", action="store_true", help="write report.md without the figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_robot_argument(p, "the robot to simulate, in place of the spec's campaign.robot")
     p.set_defaults(handler=handle)
 
 
@@ -42,8 +43,8 @@ def handle(args: argparse.Namespace) -> ExitCode:
     from deltasim.errors import ConfigError
 
     if args.report_only is not None:
-        if args.spec is not None or args.out is not None or args.resume:
-            raise ConfigError("--report-only DIR takes no SPEC, --out or --resume")
+        if args.spec is not None or args.out is not None or args.resume or args.robot is not None:
+            raise ConfigError("--report-only DIR takes no SPEC, --out, --resume or --robot")
         return _report(args.report_only, figures=not args.no_figures)
     if args.spec is None or args.out is None:
         raise ConfigError("deltasim campaign needs SPEC.toml and --out DIR (or --report-only DIR)")
@@ -54,7 +55,7 @@ def handle(args: argparse.Namespace) -> ExitCode:
     from deltasim.campaign.spec import load_spec
     from deltasim.cli.common import output_folder
 
-    spec = load_spec(args.spec)  # every check of the spec, before anything starts
+    spec = load_spec(args.spec, args.robot)  # every check of the spec, before anything starts
     for module in ("pyarrow.parquet", "distributed", "tqdm"):
         require(module)
     from deltasim.campaign.run import check_folder

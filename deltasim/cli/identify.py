@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from deltasim.cli.common import ExitCode, path_type, positive_int
+from deltasim.cli.common import ExitCode, add_robot_argument, path_type, positive_int
 from deltasim.names import RENAMED_IDENTIFICATION_METHODS, DynamicModel, IdentificationMethod
 
 _REMOVED_OPTIONS = ("window", "polyorder", "raw_torque")
@@ -52,6 +52,7 @@ def add_parser(sub) -> None:
     p.add_argument("--friction", action="store_true", help="physical model: add a viscous joint friction parameter")
     p.add_argument("--out", type=path_type, help="parameter file to write (default <first log's stem>_<model>.json beside it)")
     p.add_argument("--plot", action="store_true", help="also draw measured vs predicted torque per joint (PNG beside --out)")
+    add_robot_argument(p, "the robot the logs were made on, if it is not where they say (default: the logs')")
     for name in _REMOVED_OPTIONS:  # accepted only to say what replaced them
         p.add_argument("--" + name.replace("_", "-"), dest=name, nargs="?", const=True, default=None, help=argparse.SUPPRESS)
     p.set_defaults(handler=handle)
@@ -71,6 +72,8 @@ def _options_of(args: argparse.Namespace) -> list[str]:
         if value is not None:
             words += ["--" + option.replace("_", "-"), f"{value:g}"]
     words += ["--no-velocity-sensor"] * bool(args.no_velocity_sensor) + ["--friction"] * bool(args.friction)
+    if args.robot is not None:
+        words += ["--robot", str(args.robot)]
     return words
 
 
@@ -87,7 +90,8 @@ def handle(args: argparse.Namespace) -> ExitCode:
     filt = IdentificationFilter(cutoff_hz=args.cutoff_hz, position_cutoff_hz=args.position_cutoff_hz, decimation=args.decimate)
     result = identify(args.logs, model=args.model, method=args.method, validate=args.validate or None, filter=filt,
                       friction=args.friction, use_velocity_sensor=not args.no_velocity_sensor, forgetting=args.forgetting,
-                      initial_covariance=args.initial_covariance, iv_iterations=args.iterations)
+                      initial_covariance=args.initial_covariance, iv_iterations=args.iterations,
+                      robot_dir=args.robot)
     f = result.filter
     detail = ""
     if result.method == IdentificationMethod.RLS:

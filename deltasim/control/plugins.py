@@ -20,7 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from deltasim.errors import ConfigError, user_file
+from deltasim.config import read_capped
+from deltasim.errors import ConfigError
 from deltasim.names import Controller as BuiltinController
 
 __all__ = ["ControllerSpec", "LoadedController", "load_controller", "parse_controller_args"]
@@ -126,10 +127,7 @@ def _module_from_file(path: Path, spec_text: str):
     """Import a controller's source file as a private module; (module, SHA-256 of the source)."""
     if not path.is_file():
         raise ConfigError(f"controller {spec_text!r}: no such file {path}")
-    with user_file(path, "read the controller file"):
-        if path.stat().st_size > MAX_CONTROLLER_FILE_BYTES:
-            raise ConfigError(f"controller {spec_text!r}: {path} is larger than {MAX_CONTROLLER_FILE_BYTES} bytes")
-        source = path.read_bytes()
+    source = read_capped(path, MAX_CONTROLLER_FILE_BYTES, "controller file", ConfigError)
     sha256 = hashlib.sha256(source).hexdigest()
     module_name = f"deltasim_plugin_{sha256[:16]}"
     if module_name in sys.modules:  # the same source already imported in this process

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from deltasim.config import read_capped
 from deltasim.errors import ConfigError
 
 __all__ = [
@@ -166,11 +167,9 @@ def read_manifest(resources: str | os.PathLike, installed_version: str | None = 
     if not path.is_file():
         raise FmuResourceError(f"the FMU's resources lack {MANIFEST_FILE} (looked in {root}): the FMU is damaged; export it again "
                                "with 'deltasim export-fmu'")
-    if path.stat().st_size > MAX_MANIFEST_BYTES:
-        raise FmuResourceError(f"{path}: larger than {MAX_MANIFEST_BYTES} bytes; not a deltasim FMU manifest")
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        data = json.loads(read_capped(path, MAX_MANIFEST_BYTES, "FMU manifest", FmuResourceError).decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise FmuResourceError(f"{path}: not readable as JSON: {exc}") from None
     manifest = FmuManifest.from_dict(data, str(path))
     if manifest.deltasim_version != installed_version:

@@ -84,9 +84,7 @@ MAX_HELD_STEPS = 60_000
 """Rows held back from the log for a possible rollback, at most (60 s: about 30 MB)."""
 STATE_FORMAT = "deltasim-fmu-state/1"
 
-_STATE_KIND = mujoco.mjtState.mjSTATE_INTEGRATION
 _LIMIT_M2 = LOOP_CLOSURE_LIMIT_M**2
-_BAD_QACC = int(mujoco.mjtWarning.mjWARN_BADQACC)
 _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
 LOGGED_FIELDS = ("alpha_rad", "alpha_dot_rad_s", "platform_position_mm", "loop_closure_error_mm", "platform_tilt_deg",
@@ -170,7 +168,7 @@ class FmuPlant:
         offset = scenario.payload.com_offset_mm if scenario.payload is not None else (0.0, 0.0, 0.0)
         self.scenario = dataclasses.replace(scenario, payload=Payload(payload_kg, offset) if payload_kg > 0 else None)
         self.plant: DeltaPlant = plant_for(self.scenario, geometry, model_dir=Path(resources) / MODEL_FOLDER)
-        model, data = self.plant.model, self.plant.data
+        model = self.plant.model
         if abs(model.opt.timestep - PHYSICS_STEP_S) > 1e-12:
             raise ConfigError(f"the model's time step is {model.opt.timestep} s; the FMU steps MuJoCo at {PHYSICS_STEP_S} s")
         start = np.asarray(parameters.start_position_mm, float)
@@ -188,15 +186,13 @@ class FmuPlant:
         self._generation = 0  # changes with every state change: keys the lazily computed outputs
         self._position_cache: tuple[int, np.ndarray] = (-1, np.zeros(3))
         self._closure_cache: tuple[int, float] = (-1, math.nan)
-        self._n_loop = self.plant.loop_violation_view.size
-        self._state_size = mujoco.mj_stateSize(model, _STATE_KIND)
+        self._state_size = self.plant.state_size()
         self.model_sha256 = manifest.model_sha256
         self._log: _FmuLog | None = None
         if parameters.log_path:
             path = Path(parameters.log_path).expanduser()
             with user_file(path, "create the FMU's log"):
                 self._log = _FmuLog(path, self._metadata(instance_name), self.plant)
-        self._data = data
 
     # -- time ----------------------------------------------------------------------------------
     @property
@@ -229,8 +225,7 @@ class FmuPlant:
         """Largest loop opening (mm) of the current state (MuJoCo's position stage, computed on demand)."""
         key, value = self._closure_cache
         if key != self._generation:
-            mujoco.mj_fwdPosition(self.plant.model, self._data)
-            value = float(loop_closure_from_violation(self._data.efc_pos[: self._n_loop])) * 1e3
+            value = self.plant.loop_closure_now_m() * 1e3
             self._closure_cache = (self._generation, value)
         return value
 
@@ -266,9 +261,8 @@ class FmuPlant:
         if refused is not None:
             return refused
         n = round(h_s / PHYSICS_STEP_S)
-        plant, data, log = self.plant, self._data, self._log
-        step, torque, free_rows, n_loop = plant.step, self.torque_nm.copy(), plant.free_constraint_rows, self._n_loop
-        violation_view, force_view, alpha_view = plant.loop_violation_view, plant.loop_force_view, plant.alpha_view
+        plant, log = self.plant, self._log
+        step, loop_rows, torque, alpha_view = plant.step, plant.loop_rows, self.torque_nm.copy(), plant.alpha_view
         disturbance = self._disturbance(self.step, n)
         zero = _ZERO3
         self._generation += 1
@@ -279,17 +273,14 @@ class FmuPlant:
                 log.record_start(k, self._time_of(k), plant)
             applied = torque if disturbance is None else torque + disturbance[i]
             step(applied)
-            if data.nefc == free_rows:
-                violation, force = violation_view, force_view
-            else:  # a joint at its stop moved MuJoCo's constraint arrays: read them afresh
-                violation, force = data.efc_pos[:n_loop], data.efc_force[:n_loop]
+            violation, force, moved = loop_rows()
             if log is not None:
                 log.record_step(violation, force, torque, zero if disturbance is None else disturbance[i])
-            if data.nefc != free_rows or self._at_stops:
+            if moved or self._at_stops:
                 self._note_stops(k)
             self.step = k + 1
             squared = float(violation @ violation)
-            reset = data.warning[_BAD_QACC].number > self._bad_qacc
+            reset = plant.bad_acceleration_resets() > self._bad_qacc
             if not squared <= _LIMIT_M2 or reset:  # NaN fails the comparison too
                 closure_mm = float(loop_closure_from_violation(violation)) * 1e3
                 found = first_failure(np.array([self._time_of(k)]), alpha_before[None], torque[None], np.array([closure_mm]), reset)
@@ -330,9 +321,7 @@ class FmuPlant:
     # -- state -----------------------------------------------------------------------------------
     def save_state(self) -> SavedState:
         """A copy of the whole state (MuJoCo's integration state and the FMU's own)."""
-        buffer = np.empty(self._state_size)
-        mujoco.mj_getState(self.plant.model, self._data, buffer, _STATE_KIND)
-        warnings = np.array([w.number for w in self._data.warning], dtype=np.int64)
+        buffer, warnings = self.plant.get_state()
         state = SavedState(buffer, warnings, self.step, self.torque_nm.copy(), self.failure, self._at_stops,
                            self.model_sha256, self._bad_qacc)
         if self._log is not None:
@@ -345,9 +334,7 @@ class FmuPlant:
             return f"fmi2SetFMUstate was given {type(state).__name__}, not a state of this FMU"
         if state.model_sha256 != self.model_sha256 or state.mujoco.shape != (self._state_size,):
             return "fmi2SetFMUstate was given the state of another FMU (another robot model)"
-        mujoco.mj_setState(self.plant.model, self._data, state.mujoco, _STATE_KIND)
-        for w, count in zip(self._data.warning, state.warnings.tolist()):
-            w.number = count
+        self.plant.set_state(state.mujoco, state.warnings)
         self.step, self.failure, self._at_stops, self._bad_qacc = state.step, state.failure, state.at_stops, state.bad_qacc
         self.torque_nm[:] = state.torque
         self._generation += 1
