@@ -143,6 +143,27 @@ def _temporary_path(path: Path) -> Path:
     return path.with_name(f".{stem[:100]}.{secrets.token_hex(4)}.tmp{path.suffix}")
 
 
+def remove_stale_temporaries(*paths: str | os.PathLike) -> int:
+    """Delete the temporaries `publishing` left for the destinations `paths` (one folder; their
+    writer was killed by SIGKILL before it could clean up); how many. Call only while holding the
+    lock that makes this process those destinations' one writer: a live writer's temporary looks
+    the same."""
+    patterns = []
+    for destination in map(Path, paths):
+        stem = destination.name[: -len(destination.suffix)] if destination.suffix else destination.name
+        patterns.append(rf"\.{re.escape(stem[:100])}\.[0-9a-f]{{8}}\.tmp{re.escape(destination.suffix)}")
+    if not patterns:
+        return 0
+    own = re.compile("|".join(patterns))
+    try:
+        stale = [e.path for e in os.scandir(Path(paths[0]).parent) if e.name.startswith(".") and own.fullmatch(e.name)]
+    except OSError:
+        return 0
+    for name in stale:
+        remove_quietly(name)
+    return len(stale)
+
+
 def remove_quietly(path: str | os.PathLike) -> None:
     """Delete a file if it exists (cleaning up after a failure must not raise a second error)."""
     try:

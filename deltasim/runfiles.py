@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from deltasim.errors import DeltaSimError, OutputError
-from deltasim.outputs import OutputLock, check_name, inside, partial_path, remove_quietly, safe_label, write_json
+from deltasim.outputs import OutputLock, check_name, inside, partial_path, remove_quietly, remove_stale_temporaries, safe_label, write_json
 
 if TYPE_CHECKING:
     from deltasim.simulate import RunConfig, RunResult
@@ -263,6 +263,7 @@ def check_replaceable(files: RunFiles, settings: Mapping[str, Any]) -> None:
 def claim(files: RunFiles, settings: Mapping[str, Any]) -> Iterator[RunFiles]:
     """Hold the run's lock and check that its files may be replaced (`check_replaceable`) for the block."""
     with files.lock():
+        remove_stale_temporaries(files.log, files.metrics, files.partial_log, files.partial_metrics)  # of a run killed by SIGKILL
         check_replaceable(files, settings)
         yield files
 

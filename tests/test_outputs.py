@@ -201,3 +201,20 @@ def test_input_files_are_read_capped_with_the_cheap_limit_first(tmp_path):
     if Path("/dev/zero").exists():  # size 0 by stat, endless by read: caught by reading at most cap + 1 bytes
         with pytest.raises(ConfigError, match="larger than the 4096 bytes a spec may be"):
             read_capped("/dev/zero", 4096, "spec", ConfigError)
+
+
+def test_a_runs_claim_removes_the_temporaries_a_killed_run_of_that_name_left(tmp_path):
+    """What SIGKILL leaves (`publishing`'s hidden temporaries) goes when the next run of that name
+    holds its lock; another run's temporaries, and other hidden files, stay."""
+    from deltasim.outputs import _temporary_path
+    from deltasim.runfiles import RunFiles, claim
+
+    files = RunFiles(tmp_path, "T1_fopid")
+    mine = [_temporary_path(p) for p in (files.log, files.metrics, files.partial_log, files.partial_metrics)]
+    others = [_temporary_path(RunFiles(tmp_path, "T1_fopid_payload").log), tmp_path / ".T1_fopid.notes", tmp_path / ".T1_fopid.mcap"]
+    for path in mine + others:
+        path.write_bytes(b"x")
+    with claim(files, {}):
+        pass
+    assert not any(p.exists() for p in mine)
+    assert all(p.exists() for p in others)

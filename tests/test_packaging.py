@@ -127,6 +127,22 @@ def test_wheel_holds_every_file_read_at_run_time(wheel):
     assert "deltasim/resources.py" in names
 
 
+@pytest.mark.slow(seconds=3)
+def test_pip_resolves_the_wheels_dependencies_and_refuses_python_3_10(wheel, tmp_path):
+    """pip's own resolver, without an index (only what this environment holds): the wheel's
+    Requires-Dist are all satisfied by the installed packages (nothing but deltasim to install),
+    and its Requires-Python refuses 3.10, for which mujoco>=4 has no wheels. (The fresh venv
+    below borrows these packages rather than installing them, so this is where pip checks them.)"""
+    env = dict(os.environ, PIP_DISABLE_PIP_VERSION_CHECK="1")
+    pip = [sys.executable, "-m", "pip", "install", "--dry-run", "--no-index", "--quiet"]
+    report = json.loads(_run([*pip, "--report", "-", wheel], cwd=tmp_path, env=env).stdout)
+    assert [item["metadata"]["name"] for item in report["install"]] == ["deltasim"]
+    assert report["install"][0]["metadata"]["requires_python"] == ">=3.11"
+    refused = subprocess.run([str(a) for a in [*pip, "--no-deps", "--python-version", "3.10", "--only-binary=:all:", wheel]],
+                             cwd=tmp_path, env=env, capture_output=True, text=True, timeout=TIMEOUT_S)
+    assert refused.returncode != 0 and "requires a different Python: 3.10" in refused.stderr
+
+
 @pytest.mark.slow(seconds=1)
 def test_installed_deltasim_is_the_wheel_not_the_repository(venv, workdir):
     probe = (

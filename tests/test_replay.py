@@ -2,6 +2,7 @@
 
 import json
 import math
+import re
 
 import mujoco
 import numpy as np
@@ -83,7 +84,10 @@ def test_video_has_the_expected_frame_count_and_size(tmp_path, run_files, capsys
     assert expected == 10  # ~930 steps of 1 ms
     assert frames.shape == (expected, 48, 64, 3)
     assert frames.std() > 5  # not a blank picture
-    assert "10 frames" in capsys.readouterr().out
+    printed = capsys.readouterr()
+    assert "10 frames" in printed.out
+    # the frame count and a time estimate up front, before any rendering (stderr: a progress line)
+    assert re.search(r"^deltasim: rendering 10 frames \(64x48\); about \d+ s with software rendering$", printed.err, re.M)
 
 
 def test_metrics_from_the_log_equal_the_run_s(run_files, capsys):
