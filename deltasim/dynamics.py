@@ -35,7 +35,7 @@ from deltasim.config import read_json_file
 from deltasim.errors import ConfigError
 from deltasim.geometry import GRAVITY_M_S2, DeltaGeometry
 from deltasim.kinematics import DeltaKinematics
-from deltasim.names import DynamicModel, ParametersPreset
+from deltasim.names import Controller, DynamicModel, ParametersPreset
 from deltasim.resources import data_path
 
 PAPER_PARAMETER_NAMES = tuple(f"theta{i}" for i in range(1, 15))
@@ -357,7 +357,7 @@ def load_parameters(source: str | Path) -> ParameterSet:
     keys = sorted(data) if isinstance(data, dict) else []
     if not isinstance(data, dict) or "model" not in data or "parameters" not in data:
         what = f"keys {', '.join(keys)}" if keys else f"a JSON {type(data).__name__}"
-        hint = "; it looks like a gains file: pass it to --gains" if set(keys) & {"fopid", "iopid"} else ""
+        hint = "; it looks like a gains file: pass it to --gains" if set(keys) & set(Controller.values()) else ""
         raise ConfigError(f"parameter file {path} has no 'model' and 'parameters' keys (it has {what}){hint}; "
                           "`deltasim identify` writes parameter files")
     return parameters_from_dict(data, f"parameter file {path}", str(path))

@@ -50,6 +50,7 @@ from deltasim.dynamics import DynamicState, ParameterSet, PhysicalModel
 from deltasim.errors import ConfigError, ExcitationError, user_file
 from deltasim.geometry import PAPER_GEOMETRY, DeltaGeometry
 from deltasim.kinematics import DeltaKinematics, home_position_m
+from deltasim.names import Controller, DynamicModel
 from deltasim.trajectory import TrajectorySpec, joint_reference, named_trajectory, sample
 
 __all__ = [
@@ -187,7 +188,7 @@ def observation_condition_number(spec: TrajectorySpec, geometry: DeltaGeometry =
     reference = joint_reference(spec, kinematics, dt_s=dt_s)
     f = filter or IdentificationFilter()
     if not f.is_resolved:
-        f = f.resolved(closed_loop_bandwidth_hz(load_gains("fopid")), 1.0 / dt_s)
+        f = f.resolved(closed_loop_bandwidth_hz(load_gains(Controller.FOPID)), 1.0 / dt_s)
     w = PhysicalModel(geometry).regressor(planned_state(reference))
     return condition_number(f.parallel(w), scaled=True)
 
@@ -276,7 +277,7 @@ def design_excitation(
         from deltasim.plant import DeltaPlant
 
         parameters = DeltaPlant(geometry).physical_parameters()
-    if parameters.model != "physical":
+    if parameters.model != DynamicModel.PHYSICAL:
         raise ConfigError(f"the torque check needs the physical model's parameters, got the {parameters.model} model's")
     theta = np.asarray(parameters.values[:3], float)
     checker = _Checker(geometry, limits, theta, SPEED_SAFETY)

@@ -232,7 +232,15 @@ def make_executor(jobs: int | None) -> Executor:
     return SerialExecutor() if jobs == 1 else ProcessExecutor(jobs)
 
 
-WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
+WORKER_CONFIG = {
+    "distributed.worker.profile.enabled": False,
+    # Dask's default also sets MALLOC_TRIM_THRESHOLD_=65536 in the workers (to hand freed memory back
+    # to the system sooner); a process pool's workers leave glibc's default. With it, a task's own
+    # thread took 6-22 % more CPU than in the pool (scripts/bench.py section 10 and a thread-time
+    # A/B on this noisy machine); without it Dask's wall-time overhead measured +3.5 and +6.8 %
+    # against +9.2 and +12.2 % before. A campaign's workers live as long as the campaign.
+    "distributed.nanny.pre-spawn-environ": {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1},
+}
 """Dask configuration of the workers deltasim starts; for workers started by hand the same is
 ``DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False`` in their environment (docs/cluster.md)."""
 

@@ -85,7 +85,7 @@ from deltasim.dynamics import (
 from deltasim.errors import ConfigError, DeltaSimError, IdentificationError, LogError, user_file
 from deltasim.geometry import PAPER_GEOMETRY, DeltaGeometry
 from deltasim.kinematics import DeltaKinematics
-from deltasim.names import RENAMED_IDENTIFICATION_METHODS, Controller, DynamicModel, IdentificationMethod, VelocitySource
+from deltasim.names import RENAMED_IDENTIFICATION_METHODS, Controller, DerivativeInput, DynamicModel, IdentificationMethod, VelocitySource
 from deltasim.outputs import save_figure, write_json
 from deltasim.trajectory import JointReference
 
@@ -225,7 +225,7 @@ def _closed_loop_of(metadata: dict, where: str) -> ClosedLoop | None:
         parameters = parameters_from_dict(metadata.get("parameters") or {}, f"{where}: CTC parameters")
     except (ConfigError, TypeError):
         return None
-    options = {"derivative_input": metadata.get("fopid_derivative", "rate")} if controller == Controller.FOPID else {}
+    options = {"derivative_input": metadata.get("fopid_derivative", DerivativeInput.RATE.value)} if controller == Controller.FOPID else {}
     return ClosedLoop(controller, gains, options, parameters, _velocity_source(metadata) == VelocitySource.DIFFERENCE)
 
 

@@ -112,3 +112,26 @@ def test_a_plant_batch_steps_each_run_as_its_own_plant_does():
         np.testing.assert_allclose(batch.alpha[r], plant.alpha_view, rtol=0, atol=1e-9)
     moved = np.abs(batch.alpha - batch.alpha[0]).max()
     assert moved > 1e-4  # the variants really differ (payload, friction), so the check can fail
+
+
+VISCOUS_RELATIVE = 1e-6
+"""The bound with shoulder viscous friction over a whole T1 (observed 9.6e-8 relative, FOPID, with
+delay and model mismatch as well; 4e-13 with Coulomb friction alone). MuJoCo's implicitfast
+integrator treats damping implicitly, so the velocity change a rollout returns is not the
+acceleration its solver found: the warm start the batch carries (velocity change / dt) differs from
+the one a single run's MuJoCo keeps by O(dt · damping / inertia), and the solver, converged to its
+tolerance from another start, lands 1e-10 elsewhere each step; over 18 000 steps that adds up."""
+
+
+def test_lockstep_with_viscous_friction_over_a_whole_run_stays_within_its_bound():
+    from deltasim.trajectory import named_trajectory
+
+    scenarios = [Scenario("viscous", friction=JointFriction(0.05, 0.2), delay=Delay(2), mismatch=ModelMismatch(1.1, 0.9)),
+                 Scenario("coulomb", friction=JointFriction(0.0, 0.3), delay=Delay(1), mismatch=ModelMismatch(0.9, 1.1))]
+    configs = [RunConfig(named_trajectory("T1"), "fopid", scenario=s, seed=3) for s in scenarios]
+    batched, single = run_summaries(configs), [run_single(c) for c in configs]
+    gaps = []
+    for a, b in zip(batched, single):
+        assert a.status == b.status == RunStatus.OK
+        gaps.append(max(abs(va - vb) / abs(vb) for (_, _, va), (_, _, vb) in zip(flatten(a.indexes), flatten(b.indexes))))
+    assert gaps[0] < VISCOUS_RELATIVE and gaps[1] < RELATIVE, gaps

@@ -155,3 +155,17 @@ def test_a_campaign_on_another_robot(industrial, tmp_path, capsys):
     path.write_text(text.replace("{robot}", str(tmp_path)))
     assert main(["campaign", str(path), "--out", str(tmp_path / "c")]) == 2
     assert "campaign.robot" in capsys.readouterr().err
+
+
+def test_the_documented_run_on_the_industrial_example(industrial, tmp_path):
+    """docs/robots.md's run on the industrial example: its probe trajectory fits the robot, and the
+    log is named as the page says."""
+    from deltasim.cli import main
+
+    probe = EXAMPLE.parent / "industrial_probe.json"
+    out = tmp_path / "runs"
+    assert main(["run", "--robot", str(industrial.path), "--traj", str(probe), "--out", str(out), "--quiet"]) == 0
+    name = "industrial_probe_fopid_robot-industrial_delta.mcap"
+    assert (out / name).exists()
+    docs = (Path(__file__).resolve().parent.parent / "docs" / "robots.md").read_text()
+    assert f"runs/{name} --info" in docs and "--traj examples/robots/industrial_probe.json" in docs

@@ -57,7 +57,7 @@ from deltasim.control.interface import Reference, Sensors
 from deltasim.dynamics import load_parameters
 from deltasim.errors import ConfigError, DeltaSimError, DivergenceError
 from deltasim.kinematics import closed_chain_qpos, home_position_m
-from deltasim.names import Controller, DerivativeInput, GainsPreset, NameEnum, ParametersPreset
+from deltasim.names import Condition, Controller, DerivativeInput, GainsPreset, NameEnum, ParametersPreset, TrajectoryName
 from deltasim.plant import DeltaPlant
 from deltasim.scenarios import Scenario, compose, load_scenario
 from deltasim.simulate import CONTROL_PERIOD_S, TORQUE_LIMIT_NM, ClosedLoop, RunConfig, build_controller, plant_for
@@ -276,7 +276,8 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": int(round(1.0 / CONTROL_PERIOD_S))}  # noqa: RUF012 - Gymnasium's Env declares it so
     """One frame per control step is real time: 1000 frames per second."""
 
-    def __init__(self, *, trajectory: str | Path | TrajectorySpec = "T1", scenario: str | Path | Scenario = "nominal",
+    def __init__(self, *, trajectory: str | Path | TrajectorySpec = TrajectoryName.T1.value,
+                 scenario: str | Path | Scenario = Condition.NOMINAL.value,
                  action: str = ActionMode.TORQUE.value, action_limit_nm: float | None = None,
                  controller: str = Controller.FOPID.value, gains: str = GainsPreset.PAPER.value,
                  parameters: str = ParametersPreset.AUTHORS.value, fopid_derivative: str = DerivativeInput.RATE.value,
