@@ -39,8 +39,16 @@ LONG = {"name": "long", "waypoints_mm": [[0, 0, 360]] + [[120 * (i % 2), 120 * (
         "speed_mm_s": 60, "blend_s": 0.2}
 
 
+def _sigint_as_a_terminal_gives_it():
+    """preexec_fn: SIGINT at its default in the child, whatever this process inherited. A suite
+    started in the background by a non-interactive shell (``make test &``) has SIGINT ignored, a
+    child would inherit that, and Python would then install no KeyboardInterrupt handler at all."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(*args, cwd=None):
-    return subprocess.Popen(DELTASIM + list(args), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=cwd)
+    return subprocess.Popen(DELTASIM + list(args), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=cwd,
+                            preexec_fn=_sigint_as_a_terminal_gives_it)
 
 
 def _wait_for(condition, proc, timeout_s=120.0):
@@ -170,7 +178,8 @@ def test_ctrl_c_during_the_start_up_imports_is_one_line(tmp_path, module):
         "from deltasim.cli import main\n"
         "sys.exit(main())\n"
     )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=ENV, timeout=120)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=ENV, timeout=120,
+                          preexec_fn=_sigint_as_a_terminal_gives_it)
     assert proc.returncode == ExitCode.INTERRUPTED and proc.stderr.strip().splitlines() == [INTERRUPTED], proc.stderr
 
 
@@ -324,7 +333,7 @@ def test_ctrl_c_in_a_terminal_stops_a_parallel_batch_in_one_line(tmp_path):
     out = tmp_path / "batch"
     proc = subprocess.Popen(DELTASIM + ["batch", "--traj", str(trajectory), "--condition", "nominal", "payload", "--jobs", "2",
                                         "--out", str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=ENV, start_new_session=True)
+                            env=ENV, start_new_session=True, preexec_fn=_sigint_as_a_terminal_gives_it)
     assert _wait_for(lambda: any(out.glob("*.partial.mcap")), proc)
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=300)
