@@ -25,7 +25,8 @@ FIGURES = ("tracking", "spatial_error", "joint_error", "torque", "plant")
 
 
 def plot_run(series: StepRecord, out_dir: str | Path, stem: str, title: str = "") -> list[Path]:
-    """Write `<stem>_{tracking,spatial_error,joint_error,torque}.png` into `out_dir`."""
+    """Write `<stem>_{tracking,spatial_error,joint_error,torque}.png` (Figs. 10-13) into `out_dir`, and
+    `<stem>_plant.png` (loop forces and motor power) when the record holds them."""
     out = output_folder(out_dir, "figure folder")
     t = series.time_s
     ref_p, p = series["reference_position_mm"], series["platform_position_mm"]
