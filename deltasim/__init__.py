@@ -12,5 +12,7 @@ __version__ = "0.1.0"  # the only place: pyproject.toml reads it (dynamic versio
 
 # MuJoCo fixes its OpenGL backend when it is first imported; without a display, offscreen
 # rendering (replay --video) needs EGL (Mesa's software renderer works here).
+OPENGL_CHOSEN_BY_USER = "MUJOCO_GL" in _os.environ
+"""Whether MUJOCO_GL came from the user's environment (the CLI then leaves it alone)."""
 if not _os.environ.get("DISPLAY"):
     _os.environ.setdefault("MUJOCO_GL", "egl")

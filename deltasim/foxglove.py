@@ -214,6 +214,10 @@ def frame_transforms_message(time_s: float, names: list[str], xpos: np.ndarray, 
     ]}
 
 
+TF_RATE_HZ = 50.0
+"""Default rate of `/tf` messages (Hz)."""
+
+
 class SceneLogger:
     """Writes `/tf` and `/scene` into a run log, block by block, alongside the per-step channels.
 
@@ -236,7 +240,7 @@ class SceneLogger:
     """
 
     def __init__(self, writer, model: mujoco.MjModel, geometry: DeltaGeometry, reference_position_mm,
-                 rate_hz: float = 50.0, scene_period_s: float = 5.0):
+                 rate_hz: float = TF_RATE_HZ, scene_period_s: float = 5.0):
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"rate_hz must be a positive number, got {rate_hz!r}")
         if not (math.isfinite(scene_period_s) and scene_period_s > 0):

@@ -494,6 +494,20 @@ class RunLogWriter:
                 raise LogError(f"cannot publish {self.partial_path} as {self.path}: {exc.strerror or exc}") from None
             self._published = True
 
+    def abandon(self) -> None:
+        """Write every step received so far, then close the file without its status and summary,
+        as a killed process leaves it (readers report the log "never closed"). For a writer whose
+        feeder is gone (`deltasim.runlog`). Idempotent."""
+        if self._closed:
+            return
+        try:
+            self._finish_chunk(None)
+            self._wait_io()
+        finally:
+            self._closed = True
+            self._io.shutdown(wait=True)
+            self._stream.close()
+
     @property
     def written_path(self) -> str:
         """Where the log is now: `path` once published, `partial_path` before and after an incomplete close."""

@@ -12,6 +12,7 @@ Units are in the names (`_mm`, `_rad`, `_nm`, ...); positions are in the paper's
 
 from __future__ import annotations
 
+import mmap
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
@@ -78,6 +79,21 @@ FIELDS_BY_TOPIC: dict[str, tuple[Field, ...]] = {
 }
 
 
+def shared_empty(shape: tuple[int, ...]) -> np.ndarray:
+    """An uninitialised float array in anonymous shared memory: a process forked after this call
+    reads what this one writes into it (the log child of `deltasim.runlog`)."""
+    size = int(np.prod(shape, dtype=np.int64)) * np.dtype(float).itemsize
+    return np.ndarray(shape, dtype=float, buffer=mmap.mmap(-1, max(size, 1)))
+
+
+def is_shared(array: np.ndarray) -> bool:
+    """True for an array from `shared_empty` (or a view of one)."""
+    base: object = array
+    while isinstance(base, np.ndarray):
+        base = base.base
+    return isinstance(base, mmap.mmap)
+
+
 class StepRecord:
     """Per-step arrays of one run: `time_s` (N,) and every field of `FIELDS`, (N,) + field shape.
 
@@ -96,12 +112,23 @@ class StepRecord:
         object.__setattr__(self, "_arrays", {name: arrays[name] for name in (TIME_FIELD, *FIELD_NAMES)})
 
     @classmethod
-    def allocate(cls, time_s: np.ndarray) -> StepRecord:
-        """Uninitialised arrays for every field, one row per time in `time_s` (the loop fills them)."""
+    def allocate(cls, time_s: np.ndarray, shared: bool = False) -> StepRecord:
+        """Uninitialised arrays for every field, one row per time in `time_s` (the loop fills them);
+        with `shared`, in shared memory (`shared_empty`), times included."""
         n = len(time_s)
-        arrays = {f.name: np.empty((n, *f.shape)) for f in FIELDS}
-        arrays[TIME_FIELD] = np.asarray(time_s, float)
+        empty = shared_empty if shared else np.empty
+        arrays = {f.name: empty((n, *f.shape)) for f in FIELDS}
+        if shared:
+            arrays[TIME_FIELD] = shared_empty((n,))
+            arrays[TIME_FIELD][:] = time_s
+        else:
+            arrays[TIME_FIELD] = np.asarray(time_s, float)
         return cls(arrays)
+
+    @property
+    def shared(self) -> bool:
+        """True when every array is in shared memory (`allocate(..., shared=True)`)."""
+        return all(is_shared(a) for a in self._arrays.values())
 
     def head(self, n: int) -> StepRecord:
         """The first `n` rows (views, no copy)."""
@@ -133,3 +160,36 @@ class StepRecord:
     def __len__(self) -> int:
         """Number of steps (rows)."""
         return int(self._arrays[TIME_FIELD].shape[0])
+
+
+@dataclass(frozen=True, eq=False)
+class BodyPoses:
+    """World-frame poses of every MuJoCo body at every `every_steps`-th control step (the steps the
+    /tf channel samples): row j holds step ``j * every_steps``; rows not reached yet are NaN."""
+
+    xpos_m: np.ndarray
+    """(S, nbody, 3)"""
+    xquat: np.ndarray
+    """(S, nbody, 4), (w, x, y, z)"""
+    every_steps: int
+    """Sampling period in control steps."""
+
+    @classmethod
+    def allocate(cls, steps: int, nbody: int, every_steps: int, shared: bool = False) -> BodyPoses:
+        """NaN rows for the sampled steps of a run of `steps` control steps (in shared memory if `shared`)."""
+        rows = -(-steps // every_steps)
+        empty = shared_empty if shared else np.empty
+        xpos, xquat = empty((rows, nbody, 3)), empty((rows, nbody, 4))
+        xpos.fill(np.nan)
+        xquat.fill(np.nan)
+        return cls(xpos, xquat, every_steps)
+
+    def steps(self) -> np.ndarray:
+        """The control step of each row, (S,)."""
+        return np.arange(len(self.xpos_m)) * self.every_steps
+
+    def between(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(steps, xpos_m, xquat) of the sampled steps in [start, stop)."""
+        every = self.every_steps
+        rows = slice(-(-start // every), -(-stop // every))
+        return self.steps()[rows], self.xpos_m[rows], self.xquat[rows]

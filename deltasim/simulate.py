@@ -40,9 +40,8 @@ from deltasim.control.interface import PlannedController, Reference, Sensors
 from deltasim.control.plugins import ControllerSpec, load_controller, parse_controller_args
 from deltasim.dynamics import ParameterSet, load_parameters
 from deltasim.errors import ConfigError, ControllerError, DivergenceError
-from deltasim.foxglove import SceneLogger
+from deltasim.foxglove import TF_RATE_HZ
 from deltasim.geometry import PAPER_GEOMETRY, DeltaGeometry
-from deltasim.logs import RunLogWriter
 from deltasim.metrics import performance_indexes
 from deltasim.names import Controller, DerivativeInput, GainsPreset, ParametersPreset, VelocitySource
 from deltasim.plant import (
@@ -53,11 +52,12 @@ from deltasim.plant import (
     platform_position_from_pose,
     platform_tilt_from_pose,
 )
-from deltasim.record import StepRecord
+from deltasim.record import BodyPoses, StepRecord
 from deltasim.robot import RobotFolder, is_authors_robot, robot_folder
 from deltasim.runfiles import run_stem
 from deltasim.runfiles import write_failed_metrics as write_failed_metrics  # moved there; kept importable here
 from deltasim.runfiles import write_metrics as write_metrics
+from deltasim.runlog import ForkedRunLog, RunLog, can_fork, open_run_log
 from deltasim.scenarios import Scenario
 from deltasim.trajectory import JointReference, TrajectorySpec, joint_reference
 
@@ -146,21 +146,9 @@ class RunResult:
     series: StepRecord
     """Every recorded field, one row per control step (`deltasim.record.FIELDS`)."""
     body_poses: BodyPoses
-    """MuJoCo's world-frame body poses at the /tf rate (NaN at the other steps)."""
+    """MuJoCo's world-frame body poses at the /tf rate (the sampled steps only)."""
     stops: dict[str, float] = field(default_factory=dict)
     """Joints that reached a mechanical stop: name -> time (s) it first did."""
-
-
-@dataclass(frozen=True, eq=False)
-class BodyPoses:
-    """World-frame poses of every MuJoCo body, kept at the steps the /tf channel samples (else NaN)."""
-
-    xpos_m: np.ndarray
-    """(N, nbody, 3)"""
-    xquat: np.ndarray
-    """(N, nbody, 4), (w, x, y, z)"""
-    every_steps: int
-    """Sampling period in control steps (steps k with k % every_steps == 0 hold poses)."""
 
 
 def run_metadata(config: RunConfig, controller: dict) -> dict:
@@ -283,20 +271,17 @@ class _Recorder:
     step it happens (an event in the log).
     """
 
-    def __init__(self, plant: DeltaPlant, record: StepRecord, pose: np.ndarray, sensors: _Sensors, actuators: _Actuators,
-                 writer: RunLogWriter | None, scene: SceneLogger | None, dt_s: float,
-                 progress: Callable[[float], None] | None):
+    def __init__(self, plant: DeltaPlant, record: StepRecord, pose: np.ndarray, body_poses: BodyPoses, sensors: _Sensors,
+                 actuators: _Actuators, log: RunLog | ForkedRunLog | None, progress: Callable[[float], None] | None):
         n = len(record)
-        self.plant, self.record, self.writer, self.scene, self.progress = plant, record, writer, scene, progress
+        self.plant, self.record, self.log, self.progress = plant, record, log, progress
         self._pose = pose
         self._violation = np.empty((n, plant.loop_violation_view.size))
         self._force = np.empty((n, plant.loop_force_view.size))
         self._loop_rows = plant.loop_rows
         self._xpos_v, self._xquat_v = plant.body_xpos_view, plant.body_xquat_view
-        # /tf is sampled on the first step of each 1/rate interval: every `pose_every` steps.
-        self.pose_every = max(1, int(round(1.0 / (scene.rate_hz * dt_s)))) if scene is not None else n + 1
-        self.body_poses = BodyPoses(np.full((n, *plant.body_xpos_view.shape), np.nan),
-                                    np.full((n, *plant.body_xquat_view.shape), np.nan), self.pose_every)
+        self.body_poses = body_poses
+        self._xpos_rows, self._xquat_rows, self.pose_every = body_poses.xpos_m, body_poses.xquat, body_poses.every_steps
         self._measured, self._measured_dot = record.alpha_measured_rad, record.alpha_dot_measured_rad_s
         self._keep_measurement = sensors.corrupted
         self._shaped = actuators.shaped
@@ -312,8 +297,8 @@ class _Recorder:
             self._measured_dot[k] = measured_dot
         self._violation[k], self._force[k], moved = self._loop_rows()
         if k % self.pose_every == 0:
-            self.body_poses.xpos_m[k] = self._xpos_v
-            self.body_poses.xquat[k] = self._xquat_v
+            self._xpos_rows[k // self.pose_every] = self._xpos_v
+            self._xquat_rows[k // self.pose_every] = self._xquat_v
         if moved or self._at_stops:
             self._note_stops(k)
         if k + 1 - self.block_start >= BLOCK_STEPS:
@@ -342,8 +327,8 @@ class _Recorder:
         t = float(self.record.time_s[k])
         for joint in sorted(now - self._at_stops):
             self.stops.setdefault(joint, t)
-            if self.writer is not None:
-                self.writer.write_event(t, "mechanical_stop", f"{joint} reached its mechanical stop at t = {t:.3f} s", joint=joint)
+            if self.log is not None:
+                self.log.write_event(t, "mechanical_stop", f"{joint} reached its mechanical stop at t = {t:.3f} s", joint=joint)
         self._at_stops = now
 
     def finish_block(self, stop: int) -> None:
@@ -365,12 +350,8 @@ class _Recorder:
         failure = first_failure(r.time_s[sl], r.alpha_rad[sl], r.torque_nm[sl], r.loop_closure_error_mm[sl],
                                  self.plant.physics_was_reset())
         last = stop if failure is None else start + failure[0]
-        if self.writer is not None and last > start:
-            self.writer.write_steps(r.rows(start, last))
-            if self.scene is not None:
-                every = self.pose_every
-                sampled = np.arange(-(-start // every) * every, last, every)
-                self.scene.write_block(r.time_s[sampled], self.body_poses.xpos_m[sampled], self.body_poses.xquat[sampled])
+        if self.log is not None and last > start:
+            self.log.write_block(start, last)
         self.block_start, self.steps = stop, last
         if failure is not None:
             raise DivergenceError(failure[1], float(r.time_s[last]))
@@ -392,7 +373,7 @@ class ClosedLoop:
     and ``loop.recorder.finish_block(len(reference))`` after the last step. The plant must be at
     the reference's start (``plant.reset(reference.position_m[0])``) when the loop is built.
     With `log_path`, the run is logged to MCAP with `metadata` as its /metadata (the caller
-    closes ``loop.writer``).
+    closes ``loop.log``; `log_in_child` as in `deltasim.runlog.open_run_log`).
 
     Raises
     ------
@@ -401,21 +382,25 @@ class ClosedLoop:
     """
 
     def __init__(self, config: RunConfig, plant: DeltaPlant, reference: JointReference, log_path: str | Path | None = None,
-                 metadata: dict | None = None, progress: Callable[[float], None] | None = None):
+                 metadata: dict | None = None, progress: Callable[[float], None] | None = None,
+                 log_in_child: bool | None = None):
         n = len(reference)
-        record = StepRecord.allocate(reference.t_s)
+        in_child = log_path is not None and (can_fork() if log_in_child is None else log_in_child)
+        record = StepRecord.allocate(reference.t_s, shared=in_child)  # a forked log child reads it where the loop writes it
         record.reference_position_mm[:] = reference.position_m * 1e3
         record.reference_alpha_rad[:] = reference.alpha_rad
         record.reference_alpha_dot_rad_s[:] = reference.alpha_dot_rad_s
         record.reference_alpha_ddot_rad_s2[:] = reference.alpha_ddot_rad_s2
         record.disturbance_nm[:] = config.scenario.disturbance_nm(reference.t_s)
         pose = np.empty((n, plant.platform_pose_view.size))  # raw free-joint poses, converted per block
+        # /tf is sampled on the first step of each 1/rate interval: every `every` steps.
+        every = max(1, int(round(1.0 / (TF_RATE_HZ * config.dt_s)))) if log_path is not None else n + 1
+        body_poses = BodyPoses.allocate(n, plant.model.nbody, every, shared=in_child)
         self.reference, self.record = reference, record
         self.sensors = _Sensors(plant, record, pose, config.scenario, config.seed, config.dt_s)
         self.actuators = _Actuators(plant, record, config.scenario, config.dt_s)
-        self.writer = RunLogWriter(log_path, metadata or {}) if log_path is not None else None
-        scene = SceneLogger(self.writer, plant.model, config.geometry, record.reference_position_mm) if self.writer is not None else None
-        self.recorder = _Recorder(plant, record, pose, self.sensors, self.actuators, self.writer, scene, config.dt_s, progress)
+        self.log = open_run_log(log_path, metadata or {}, record, body_poses, plant.model, config.geometry, in_child) if log_path is not None else None
+        self.recorder = _Recorder(plant, record, pose, body_poses, self.sensors, self.actuators, self.log, progress)
 
     def indexes(self) -> dict:
         """The paper's indexes (eq. 43-46) of the steps recorded, on the true state and the applied torque."""
@@ -573,6 +558,7 @@ def simulate(
     progress: Callable[[float], None] | None = None,
     plant: DeltaPlant | None = None,
     controller: Any | None = None,
+    log_in_child: bool | None = None,
 ) -> RunResult:
     """Run the closed loop for `config`: sense → control → act → record, once per control step.
 
@@ -590,6 +576,8 @@ def simulate(
     controller
         A `deltasim.control.Controller` (or `PlannedController`) object to run instead of loading
         ``config.controller``.
+    log_in_child
+        Write the log from a forked child process (None: where one pays, `deltasim.runlog.can_fork`).
 
     Raises
     ------
@@ -606,8 +594,9 @@ def simulate(
     n = len(reference)
     plant.reset(reference.position_m[0])
     running, identity = build_controller(config, plant, reference, controller)
-    loop = ClosedLoop(config, plant, reference, log_path, run_metadata(config, identity) if log_path is not None else None, progress)
-    record, writer, recorder = loop.record, loop.writer, loop.recorder
+    loop = ClosedLoop(config, plant, reference, log_path, run_metadata(config, identity) if log_path is not None else None, progress,
+                      log_in_child)
+    record, writer, recorder = loop.record, loop.log, loop.recorder
     sense, control, act, record_step = loop.sensors.sense, running.torque_at, loop.actuators.act, recorder.record_step
 
     loop_started = time.perf_counter()

@@ -221,11 +221,14 @@ def whole_processes(repeat: int) -> tuple[float, float, float, int]:
     scene = model_dir() / "scene.xml"  # the model DeltaPlant loads when given none
     console = Path(sys.executable).with_name("deltasim")
     front = [str(console)] if console.exists() else [sys.executable, "-m", "deltasim.cli"]
+    raw = [sys.executable, "-c", RAW_PROCESS, str(scene), str(steps), json.dumps(plant.data.qpos.tolist()), json.dumps(hold.tolist())]
+    run_s = raw_s = empty_s = math.inf
     with tempfile.TemporaryDirectory() as tmp:
-        run_s = best_wall_s(front + ["run", "--traj", PROCESS_TRAJECTORY, "--ctrl", PROCESS_CONTROLLER, "--quiet", "--out", tmp], repeat)
-    raw_s = best_wall_s([sys.executable, "-c", RAW_PROCESS, str(scene), str(steps), json.dumps(plant.data.qpos.tolist()),
-                                      json.dumps(hold.tolist())], repeat)
-    empty_s = best_wall_s([sys.executable, "-c", "pass"], repeat)
+        run = front + ["run", "--traj", PROCESS_TRAJECTORY, "--ctrl", PROCESS_CONTROLLER, "--quiet", "--out", tmp]
+        for _ in range(repeat):  # in turn, so that the machine's drift reaches both alike
+            run_s = min(run_s, best_wall_s(run, 1))
+            raw_s = min(raw_s, best_wall_s(raw, 1))
+            empty_s = min(empty_s, best_wall_s([sys.executable, "-c", "pass"], 1))
     return run_s, raw_s, empty_s, steps
 
 

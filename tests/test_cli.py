@@ -315,9 +315,10 @@ def test_a_closed_stdout_ends_quietly():
     assert proc.stderr == "" and proc.returncode == ExitCode.PIPE_CLOSED
 
 
-def _modules_after(code: str) -> set[str]:
+def _modules_after(code: str, **env: str) -> set[str]:
+    environment = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"} | env
     proc = subprocess.run([sys.executable, "-c", code + "\nimport sys; print(' '.join(sorted(sys.modules)))"],
-                          capture_output=True, text=True, timeout=120, check=True)
+                          capture_output=True, text=True, timeout=120, check=True, env=environment)
     return set(proc.stdout.split())
 
 
@@ -331,8 +332,16 @@ def test_building_the_parser_imports_no_numeric_library():
 def test_run_imports_only_what_it_uses(tmp_path, short_file):
     modules = _modules_after(f"from deltasim.cli import main; main(['run', '--traj', {str(short_file)!r}, '--out', {str(tmp_path)!r}, '--quiet'])")
     assert "mujoco" in modules and "deltasim.simulate" in modules  # it did run
-    for unused in ("scipy.optimize", "scipy.signal", "scipy.special", "matplotlib", "trimesh", "control", "pandas", "deltasim.control.tuning"):
+    for unused in ("scipy.optimize", "scipy.signal", "scipy.special", "matplotlib", "trimesh", "control", "pandas", "deltasim.control.tuning",
+                   "OpenGL", "mujoco.egl", "mujoco.glfw"):  # it draws nothing: MuJoCo comes without an OpenGL backend
         assert unused not in modules, unused
+
+
+def test_a_backend_the_user_chose_is_kept_and_the_environment_put_back(tmp_path, short_file):
+    run = f"from deltasim.cli import main; main(['run', '--traj', {str(short_file)!r}, '--out', {str(tmp_path)!r}, '--quiet'])"
+    assert "mujoco.egl" in _modules_after(run, MUJOCO_GL="egl")
+    after = _modules_after(run + "\nimport os; assert 'MUJOCO_GL' not in os.environ or os.environ['MUJOCO_GL'] == 'egl'")
+    assert "mujoco.egl" not in after
 
 
 def test_help_lists_the_names_from_their_enums(capsys):

@@ -114,14 +114,14 @@ def test_tf_holds_mujoco_s_body_poses_at_rate(short_run):
     assert len(payloads) == len(expected_steps) == int(np.ceil(len(t_s) / 1000 * RATE_HZ - 1e-9))
     np.testing.assert_allclose(times, t_s[expected_steps], atol=1e-9)
     names = body_names(DeltaPlant().model)
-    xpos, xquat = result.body_poses.xpos_m, result.body_poses.xquat
+    xpos, xquat, every = result.body_poses.xpos_m, result.body_poses.xquat, result.body_poses.every_steps
     for k, payload in zip(expected_steps, payloads):
         transforms = payload["transforms"]
         assert [tr["child_frame_id"] for tr in transforms] == names
         assert all(tr["parent_frame_id"] == "world" for tr in transforms)
         got_p = np.array([[tr["translation"][a] for a in "xyz"] for tr in transforms])
         got_q = np.array([[tr["rotation"][a] for a in "wxyz"] for tr in transforms])
-        assert np.array_equal(got_p, xpos[k, 1:]) and np.array_equal(got_q, xquat[k, 1:])  # exact: floats round-trip
+        assert np.array_equal(got_p, xpos[k // every, 1:]) and np.array_equal(got_q, xquat[k // every, 1:])  # exact: floats round-trip
         stamp = transforms[0]["timestamp"]
         assert stamp["sec"] * 10**9 + stamp["nsec"] == int(round(t_s[k] * 1e9))
 

@@ -100,7 +100,7 @@ def _main(argv: Sequence[str] | None, interrupted: list[int]) -> int:
     from deltasim.errors import DeltaSimError, DivergenceError
 
     args = build_parser().parse_args(argv)
-    with _notes_to_stderr():
+    with _notes_to_stderr(), _opengl_unless_drawing(getattr(args, "renders", False)):
         try:
             code = args.handler(args)
             sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
@@ -125,6 +125,28 @@ def _main(argv: Sequence[str] | None, interrupted: list[int]) -> int:
             _say(f"internal error: {type(exc).__name__}: {_first_line(exc)}"
                  + ("" if shown else " (DELTASIM_TRACEBACK=1 shows where)"))
             return ExitCode.INTERNAL
+
+
+@contextmanager
+def _opengl_unless_drawing(renders: bool) -> Iterator[None]:
+    """While a command that draws nothing runs, MuJoCo is imported without an OpenGL backend (EGL's
+    bindings cost about 25 ms of start-up), unless the user chose one with MUJOCO_GL. Commands
+    that render (``replay --video``, the viewer) set ``renders`` on their namespace. The
+    environment is put back afterwards (tests call `main`)."""
+    import deltasim
+
+    if renders or deltasim.OPENGL_CHOSEN_BY_USER or "mujoco" in sys.modules:
+        yield
+        return
+    before = os.environ.get("MUJOCO_GL")
+    os.environ["MUJOCO_GL"] = "disable"
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop("MUJOCO_GL", None)
+        else:
+            os.environ["MUJOCO_GL"] = before
 
 
 def _caused_by_interrupt(exc: BaseException) -> bool:

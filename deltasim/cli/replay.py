@@ -26,7 +26,7 @@ def add_parser(sub) -> None:
     p.add_argument("--metrics", action="store_true", help="recompute the performance indexes from the log and print them")
     p.add_argument("--info", action="store_true", help="print duration, status, channels, scenario, controller, gains, seed")
     add_robot_argument(p, "the robot the run was made on, if it is not where its log says (default: the log's)")
-    p.set_defaults(handler=handle)
+    p.set_defaults(handler=handle, renders=True)  # the MuJoCo viewer or offscreen video frames
 
 
 def handle(args: argparse.Namespace) -> ExitCode:
