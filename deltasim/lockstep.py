@@ -178,7 +178,9 @@ class _Lockstep:
             raise ConfigError(f"delay.steps {int(self.delay.max())} is not shorter than the run ({n} control steps)")
         self.torque_max = np.array([s.limits.torque_max_nm if s.limits is not None else math.inf for s in scenarios])[:, None]
         self.rate_max = np.array([s.limits.rate_max_nm_s * self.dt if s.limits is not None else math.inf for s in scenarios])[:, None]
-        self.shaped = bool(np.any(self.delay)) or bool(np.any(np.isfinite(self.torque_max))) or bool(np.any(np.isfinite(self.rate_max)))
+        self.rate_limited, self.saturated = bool(np.any(np.isfinite(self.rate_max))), bool(np.any(np.isfinite(self.torque_max)))
+        self.shaped = bool(np.any(self.delay)) or self.rate_limited or self.saturated  # (clipping at ±inf is the identity)
+        self._runs = np.arange(b)
         self.corrupted = self.noise is not None or self.velocity_noise is not None or self.quantised.size > 0 or bool(np.any(self.difference))
         self.ring = np.zeros((int(self.delay.max()) + 1, b, 3))
 
@@ -208,10 +210,10 @@ class _Lockstep:
             return commanded
         ring = self.ring
         ring[k % len(ring)] = commanded
-        applied = ring[np.maximum(k - self.delay, 0) % len(ring), np.arange(self.b)]
-        if k:
+        applied = ring[np.maximum(k - self.delay, 0) % len(ring), self._runs]
+        if k and self.rate_limited:
             applied = np.clip(applied, previous - self.rate_max, previous + self.rate_max)
-        return np.clip(applied, -self.torque_max, self.torque_max)
+        return np.clip(applied, -self.torque_max, self.torque_max) if self.saturated else applied
 
     # -- the run ---------------------------------------------------------------------------------
     def run(self) -> list[RunSummary]:

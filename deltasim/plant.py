@@ -466,8 +466,8 @@ class PlantBatch:
         self.n_loop_sensors = self._loop_sensors.stop - self._loop_sensors.start
         self.nq = m.nq
         qpos_at = 1 + np.arange(m.nq)  # FULLPHYSICS: time, qpos, qvel, ...
-        self._qvel_at = 1 + m.nq + np.arange(m.nv)
-        self._alpha_at, self._alpha_dot_at = qpos_at[base.shoulder_qpos], self._qvel_at[base.shoulder_dofs]
+        self._qvel = slice(1 + m.nq, 1 + m.nq + m.nv)
+        self._alpha_at, self._alpha_dot_at = qpos_at[base.shoulder_qpos], 1 + m.nq + base.shoulder_dofs
         self.dt_s = base.control_period_s
         self.state = np.empty((self.b, nstate))
         """Every run's full physics state, (B, n): ``state[:, 1:1 + nq]`` is qpos."""
@@ -547,7 +547,7 @@ class PlantBatch:
                                       skip_checks=True)
                 out[runs] = sub_out
                 self._sensors[runs] = sensors[:, 0]
-        np.subtract(out[:, 0, self._qvel_at], state[:, self._qvel_at], out=warmstart)
+        np.subtract(out[:, 0, self._qvel], state[:, self._qvel], out=warmstart)
         warmstart *= 1.0 / self.dt_s
         self._steps += 1
         self.time_ok = np.abs(out[:, 0, 0] - self._steps * self.dt_s) < 0.5 * self.dt_s

@@ -3,9 +3,12 @@
 Prints:
 1. raw physics: mj_step of the delta model (steps/s, simulated s per wall s), with and without
    the 10 kg payload;
-2. one closed-loop run (default T1, FOPID) with and without MCAP logging: real-time factor and
-   the cost per control step of everything that is not physics, as a multiple of the physics;
-3. the parts: controller (outer loop) alone, log writing alone, per step;
+2. one closed-loop run (default T1, FOPID) without a log, with the MCAP log written in the loop's
+   process, and with it written by a forked child (`deltasim.runlog`, what `deltasim run` does
+   where a core is free): real-time factor and the cost per control step of everything that is
+   not physics, as a multiple of the physics;
+3. the parts: controller (outer loop) alone, log writing alone, what handing the log to a child
+   costs the loop, per step;
 4. peak resident memory;
 5. whole processes side by side: ``deltasim run --traj T3 --ctrl fopid --quiet`` against a fresh
    Python that loads the same model (the plant's default model folder) and calls ``mj_step`` for
@@ -78,8 +81,9 @@ def raw_physics(payload_kg: float, steps: int) -> float:
     return elapsed / done
 
 
-def closed_loop(traj: str, ctrl: str, log: bool, repeat: int) -> tuple[float, float, int, float]:
-    """(best wall seconds, best loop-only seconds, steps, simulated seconds) of one run."""
+def closed_loop(traj: str, ctrl: str, log: bool, repeat: int, log_in_child: bool | None = None) -> tuple[float, float, int, float]:
+    """(best wall seconds, best loop-only seconds, steps, simulated seconds) of one run (its log
+    written in this process or by a forked child, `deltasim.runlog`, as `log_in_child` says)."""
     from deltasim.simulate import RunConfig, simulate
     from deltasim.trajectory import named_trajectory
 
@@ -88,7 +92,7 @@ def closed_loop(traj: str, ctrl: str, log: bool, repeat: int) -> tuple[float, fl
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(repeat):
             start = time.perf_counter()
-            result = simulate(config, log_path=Path(tmp) / "bench.mcap" if log else None)
+            result = simulate(config, log_path=Path(tmp) / "bench.mcap" if log else None, log_in_child=log_in_child)
             best = min(best, time.perf_counter() - start)
             best_loop = min(best_loop, result.loop_wall_time_s)
     return best, best_loop, result.steps, float(result.series["time_s"][-1])
@@ -532,11 +536,10 @@ def main() -> None:
 
     print(f"\n2. closed loop, {args.traj} with {args.ctrl} (best of {args.repeat}; includes set-up: model load, reference, CTC terms)")
     rows = {}
-    for log in (False, True):
-        wall, loop, steps, sim_s = closed_loop(args.traj, args.ctrl, log, args.repeat)
+    for label, log, in_child in (("no log", False, None), ("log in-process", True, False), ("log in a child", True, True)):
+        wall, loop, steps, sim_s = closed_loop(args.traj, args.ctrl, log, args.repeat, in_child)
         per_step = loop / steps
-        rows[log] = per_step
-        label = "with MCAP log" if log else "no log"
+        rows[label] = per_step
         print(f"   {label:14s} whole run {wall:6.3f} s for {sim_s:.2f} s simulated = {sim_s / wall:5.1f}x real time "
               f"(set-up {wall - loop:5.3f} s); loop alone {sim_s / loop:5.1f}x real time, "
               f"{per_step * 1e6:5.1f} us/step = {per_step / physics:4.2f}x physics, of which "
@@ -547,8 +550,10 @@ def main() -> None:
     w = logging_cost(20000)
     print(f"   physics (mj_step)        {physics * 1e6:6.1f} us  1.00x")
     print(f"   controller ({args.ctrl})      {c * 1e6:6.1f} us  {c / physics:4.2f}x physics")
-    print(f"   log write (3 messages)   {w * 1e6:6.1f} us  {w / physics:4.2f}x physics")
-    rest = rows[True] - physics - c - w
+    print(f"   log write (3 messages)   {w * 1e6:6.1f} us  {w / physics:4.2f}x physics (in-process; the child's work otherwise)")
+    print(f"   log handed to a child    {(rows['log in a child'] - rows['no log']) * 1e6:6.1f} us  "
+          f"{(rows['log in a child'] - rows['no log']) / physics:4.2f}x physics (what it costs the loop, section 2)")
+    rest = rows["log in-process"] - physics - c - w
     print(f"   rest (CTC law, sensors, checks, Foxglove /tf) {rest * 1e6:6.1f} us  {rest / physics:4.2f}x physics")
 
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
