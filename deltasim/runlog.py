@@ -1,11 +1,13 @@
 """One run's MCAP log as the closed loop sees it: the per-step channels and the Foxglove scene,
 written in this process (`RunLog`) or by a forked child process (`ForkedRunLog`).
 
-Encoding a step's messages as JSON costs about a third of a logged control step. On a machine
-with a core to spare, `open_run_log` forks a child that owns the log's `RunLogWriter` and
-`SceneLogger`; the loop sends it each block of steps (about 0.5 us per step, a pickle over a
-socket) and goes on, and the child encodes and writes them on the other core. The file is the
-same byte for byte either way (``tests/test_runlog.py``).
+Encoding a step's messages as JSON, compressing and writing them costs 12-16 us of a logged
+control step. On a machine with a core to spare, `open_run_log` forks a child that owns the log's
+`RunLogWriter` and `SceneLogger`. The loop's record and body poses are in shared memory
+(`deltasim.record.shared_empty`), so per block of steps the loop sends only its row range over a
+socket (about 50 us a block of 100 steps) and goes on, while the child reads the rows, encodes
+and writes them on the other core. The file is the same byte for byte either way
+(``tests/test_runlog.py``).
 
 What the child does when things go wrong:
 
