@@ -143,7 +143,7 @@ def lockstep_section(physics_s: float, samples: int) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         for i, c in enumerate(few):
-            simulate(c, log_path=Path(tmp) / f"{i}.mcap")
+            simulate(c, log_path=Path(tmp) / f"{i}.mcap", log_in_child=False)  # as a batch's workers log: one core each
         logged = len(few) / (time.perf_counter() - start)
     best = max(rates.values())
     print(f"   single runs without a log  {single:5.2f} runs per core-second; lockstep {best / single:4.2f}x that (aim >= 1.5x)")
