@@ -171,6 +171,7 @@ class _Lockstep:
         self.quantised = np.flatnonzero(np.array(counts) > 0)
         self.count_rad = np.array(counts)[self.quantised][:, None]
         self.difference = np.array([s.velocity_source == VelocitySource.DIFFERENCE for s in scenarios])
+        self.any_difference = bool(np.any(self.difference))
         disturbances = [s.disturbance_nm(self.reference.t_s)[:, 0] for s in scenarios]
         self.disturbance = np.stack(disturbances, axis=1)[:, :, None] if any(np.any(d) for d in disturbances) else None
         self.delay = np.array([s.delay.steps if s.delay is not None else 0 for s in scenarios])
@@ -181,7 +182,7 @@ class _Lockstep:
         self.rate_limited, self.saturated = bool(np.any(np.isfinite(self.rate_max))), bool(np.any(np.isfinite(self.torque_max)))
         self.shaped = bool(np.any(self.delay)) or self.rate_limited or self.saturated  # (clipping at ±inf is the identity)
         self._runs = np.arange(b)
-        self.corrupted = self.noise is not None or self.velocity_noise is not None or self.quantised.size > 0 or bool(np.any(self.difference))
+        self.corrupted = self.noise is not None or self.velocity_noise is not None or self.quantised.size > 0 or self.any_difference
         self.ring = np.zeros((int(self.delay.max()) + 1, b, 3))
 
     # -- one step of every run ---------------------------------------------------------------------
@@ -191,7 +192,7 @@ class _Lockstep:
             q = self.quantised
             measured[q] = np.round(measured[q] / self.count_rad) * self.count_rad
         measured_dot = alpha_dot + self.velocity_noise[k] if self.velocity_noise is not None else alpha_dot.copy()
-        if k and np.any(self.difference):
+        if k and self.any_difference:
             d = self.difference
             measured_dot[d] = (measured[d] - previous[d]) * (1.0 / self.dt)
         return measured, measured_dot
@@ -285,7 +286,7 @@ class _Accumulator:
         balls = [model.joint(f"rod{i}{s}_ball").id for i in (1, 2, 3) for s in "ab"]
         self._shoulder_low, self._shoulder_high = joint_range[shoulders, 0], joint_range[shoulders, 1]  # rad
         self._shoulder_names = [f"shoulder{i}" for i in (1, 2, 3)]
-        self._ball_cone = joint_range[balls, 1]
+        self._ball_cos2 = np.square(np.cos(joint_range[balls, 1] / 2.0))
         self._ball_quat = np.array([int(model.jnt_qposadr[j]) for j in balls])[:, None] + np.arange(4)  # (6, 4) qpos indices
         self._ball_names = [model.joint(j).name for j in balls]
         self._platform_qpos = int(model.jnt_qposadr[model.joint("platform").id])
@@ -315,9 +316,10 @@ class _Accumulator:
         was_active = active | (last < m)  # runs cut in this block keep their steps before the cut
         kept = (np.arange(m)[:, None] < last[None, :]) & was_active[None, :]  # (m, runs)
         w = kept[..., None]
+        every = bool(kept.all())  # the usual block: nothing to mask
 
         def z(x):  # steps after a run's failure (or of a run already stopped) count for nothing
-            return np.where(w, x, 0.0)
+            return x if every else np.where(w, x, 0.0)
 
         sums = square_sums(z(reference_mm[rows, None, :]), z(position_mm), z(reference.alpha_rad[rows, None, :]), z(block.alpha[:m]),
                            z(reference.alpha_dot_rad_s[rows, None, :]), z(block.alpha_dot[:m]), z(block.applied[:m]))
@@ -325,15 +327,15 @@ class _Accumulator:
             self.sums[key] += value
         self.steps += kept.sum(axis=0)
         self.peak_torque = np.maximum(self.peak_torque, np.max(np.abs(z(block.applied[:m])), axis=(0, 2)))
-        self.max_closure = np.maximum(self.max_closure, np.max(np.where(kept, closure_mm, 0.0), axis=0))
-        self.max_tilt = np.maximum(self.max_tilt, np.max(np.where(kept, tilt_deg, 0.0), axis=0))
+        self.max_closure = np.maximum(self.max_closure, np.max(closure_mm if every else np.where(kept, closure_mm, 0.0), axis=0))
+        self.max_tilt = np.maximum(self.max_tilt, np.max(tilt_deg if every else np.where(kept, tilt_deg, 0.0), axis=0))
         self._note_stops(t, block.alpha[:m], qpos, kept)
 
     def _note_stops(self, t: np.ndarray, alpha: np.ndarray, qpos: np.ndarray, kept: np.ndarray) -> None:
         at_shoulder_stop = ((alpha < self._shoulder_low) | (alpha > self._shoulder_high)) & kept[..., None]  # (m, runs, 3)
         q = qpos[..., self._ball_quat]  # (m, runs, 6, 4)
-        angle = 2.0 * np.arccos(np.minimum(1.0, np.abs(q[..., 0]) / np.linalg.norm(q, axis=-1)))
-        at_ball_stop = (angle > self._ball_cone) & kept[..., None]
+        # rotation angle 2·acos(|w|/|q|) beyond the cone, i.e. w² < cos²(cone/2)·|q|² (a ball's cone is at most π)
+        at_ball_stop = (np.square(q[..., 0]) < self._ball_cos2 * np.einsum("...i,...i", q, q)) & kept[..., None]
         for hits, names in ((at_shoulder_stop, self._shoulder_names), (at_ball_stop, self._ball_names)):
             if not hits.any():
                 continue
