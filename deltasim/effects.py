@@ -235,7 +235,8 @@ class SensorNoise(Effect):
 
         def draw(scale: float) -> np.ndarray:
             unit = rng.uniform(-1.0, 1.0, size=size) if self.distribution == NoiseDistribution.UNIFORM else rng.standard_normal(size)
-            return np.repeat(unit * scale, hold, axis=0)[:n_steps]
+            unit *= scale
+            return unit if hold == 1 else np.repeat(unit, hold, axis=0)[:n_steps]
 
         position = draw(math.radians(self.position_deg))
         velocity = draw(math.radians(self.velocity_deg_s)) if self.velocity_deg_s > 0 else np.zeros((n_steps, 3))

@@ -26,7 +26,7 @@ from deltasim.errors import ConfigError, DeltaSimError, DivergenceError
 from deltasim.geometry import DeltaGeometry
 from deltasim.metrics import performance_indexes_from_sums, square_sums
 from deltasim.names import Controller, VelocitySource
-from deltasim.plant import PlantBatch, platform_position_from_pose, platform_tilt_from_pose
+from deltasim.plant import PlantBatch, platform_largest_tilt_deg, platform_position_from_pose
 from deltasim.simulate import (
     BLOCK_STEPS,
     LOOP_CLOSURE_LIMIT_M,
@@ -151,7 +151,7 @@ class _Lockstep:
         model = parameters.dynamic_model(self.geometry)
         terms = model.ctc_terms(parameters.values, planned_state(self.reference))
         self.inertia = terms.inertia
-        self.feedforward = np.tile(self.reference.alpha_ddot_rad_s2, (1, self.b))  # (steps, 3·B) rad/s²
+        self._feedforward = np.empty((self.b, 3))  # this step's q̈_d for every run (rad/s²), filled per step
         self.amplitude, self.phase = np.hypot(terms.sin_coef, terms.cos_coef), np.arctan2(terms.cos_coef, terms.sin_coef)
         self.offset = terms.offset if np.any(terms.offset) else None
         # Model mismatch: inertia and every other parameter scaled (ParameterSet.scaled); the
@@ -164,16 +164,27 @@ class _Lockstep:
     def _setup_effects(self, configs: list[RunConfig]) -> None:
         n, b = self.n, self.b
         scenarios = [c.scenario for c in configs]
-        noise = [s.sensor_noise(n, self.dt, c.seed) for s, c in zip(scenarios, configs)]
-        self.noise = np.stack([p for p, _ in noise], axis=1) if any(np.any(p) for p, _ in noise) else None
-        self.velocity_noise = np.stack([v for _, v in noise], axis=1) if any(np.any(v) for _, v in noise) else None
+        self.noise = self.velocity_noise = None  # (steps, B, 3) when any run has some, written run by run
+        for r, (s, c) in enumerate(zip(scenarios, configs)):
+            if s.noise is None:
+                continue
+            position, velocity = s.sensor_noise(n, self.dt, c.seed)
+            if np.any(position):
+                self.noise = np.zeros((n, b, 3)) if self.noise is None else self.noise
+                self.noise[:, r] = position
+            if np.any(velocity):
+                self.velocity_noise = np.zeros((n, b, 3)) if self.velocity_noise is None else self.velocity_noise
+                self.velocity_noise[:, r] = velocity
         counts = [s.quantisation.step_rad if s.quantisation is not None else 0.0 for s in scenarios]
         self.quantised = np.flatnonzero(np.array(counts) > 0)
         self.count_rad = np.array(counts)[self.quantised][:, None]
         self.difference = np.array([s.velocity_source == VelocitySource.DIFFERENCE for s in scenarios])
         self.any_difference = bool(np.any(self.difference))
-        disturbances = [s.disturbance_nm(self.reference.t_s)[:, 0] for s in scenarios]
-        self.disturbance = np.stack(disturbances, axis=1)[:, :, None] if any(np.any(d) for d in disturbances) else None
+        self.disturbance = None  # (steps, B, 1): the same torque on every joint of a run
+        for r, s in enumerate(scenarios):
+            if s.disturbance is not None and np.any(torque := s.disturbance_nm(self.reference.t_s)[:, 0]):
+                self.disturbance = np.zeros((n, b, 1)) if self.disturbance is None else self.disturbance
+                self.disturbance[:, r, 0] = torque
         self.delay = np.array([s.delay.steps if s.delay is not None else 0 for s in scenarios])
         if np.any(self.delay >= n):
             raise ConfigError(f"delay.steps {int(self.delay.max())} is not shorter than the run ({n} control steps)")
@@ -199,8 +210,9 @@ class _Lockstep:
 
     def _torque(self, k: int, measured: np.ndarray, measured_dot: np.ndarray) -> np.ndarray:
         r = self.reference
+        self._feedforward[:] = r.alpha_ddot_rad_s2[k]
         accel = self.outer_loop.acceleration((measured - r.alpha_rad[k]).ravel(), (measured_dot - r.alpha_dot_rad_s[k]).ravel(),
-                                             self.feedforward[k]).reshape(self.b, 3)
+                                             self._feedforward.ravel()).reshape(self.b, 3)
         torque = self.inertia_b * accel + self.gravity_b * (self.amplitude[k] * np.sin(measured + self.phase[k]))
         if self.offset is not None:
             torque += self.gravity_b * self.offset[k]
@@ -242,6 +254,22 @@ class _Lockstep:
                 acc.add(block, self.reference, reference_mm, active)
                 block.clear()
         return acc.summaries()
+
+
+def _largest_of_three(x: np.ndarray) -> np.ndarray:
+    """max over the last axis of (..., 3), as three elementwise maxima (numpy's reduction over a
+    short axis is 20x slower)."""
+    return np.maximum(np.maximum(x[..., 0], x[..., 1]), x[..., 2])
+
+
+def _largest_loop_opening_mm(loop_ends: np.ndarray) -> np.ndarray:
+    """Largest distance (mm) between the two ends of any loop, from framepos rows (..., n_loops·2·3)."""
+    ends = loop_ends.reshape(loop_ends.shape[:-1] + (-1, 6))  # per loop: one end (x, y, z), the other
+    d = ends[..., :3] - ends[..., 3:]
+    d *= d
+    square = d[..., 0] + d[..., 1]
+    square += d[..., 2]
+    return np.sqrt(np.max(square, axis=-1)) * 1e3
 
 
 class _Block:
@@ -298,12 +326,10 @@ class _Accumulator:
         qpos = block.qpos[:m]
         pose = qpos[..., self._platform_qpos: self._platform_qpos + 7]
         position_mm = platform_position_from_pose(self.geometry, pose) * 1e3
-        tilt_deg = np.degrees(platform_tilt_from_pose(pose))
-        ends = block.loop_ends[:m].reshape(m, self.runs, -1, 2, 3)  # MuJoCo's two ends of each loop, world frame
-        closure_mm = np.sqrt(np.max(np.sum(np.square(ends[..., 0, :] - ends[..., 1, :]), axis=-1), axis=-1)) * 1e3
+        closure_mm = _largest_loop_opening_mm(block.loop_ends[:m])
         t = reference.t_s[rows]
         # Runs whose block holds a sample outside the envelope are cut there (as `simulate` cuts its log).
-        peak = np.max(np.abs(block.commanded[:m]), axis=2)
+        peak = _largest_of_three(np.abs(block.commanded[:m]))
         outside = (~np.all(np.isfinite(block.alpha[:m]), axis=2) | ~(peak <= TORQUE_LIMIT_NM)
                    | ~(closure_mm <= LOOP_CLOSURE_LIMIT_M * 1e3) | ~block.time_ok[:m])
         last = np.full(self.runs, m)
@@ -326,9 +352,9 @@ class _Accumulator:
         for key, value in sums.items():
             self.sums[key] += value
         self.steps += kept.sum(axis=0)
-        self.peak_torque = np.maximum(self.peak_torque, np.max(np.abs(z(block.applied[:m])), axis=(0, 2)))
+        self.peak_torque = np.maximum(self.peak_torque, np.max(_largest_of_three(np.abs(z(block.applied[:m]))), axis=0))
         self.max_closure = np.maximum(self.max_closure, np.max(closure_mm if every else np.where(kept, closure_mm, 0.0), axis=0))
-        self.max_tilt = np.maximum(self.max_tilt, np.max(tilt_deg if every else np.where(kept, tilt_deg, 0.0), axis=0))
+        self.max_tilt = np.maximum(self.max_tilt, platform_largest_tilt_deg(pose, None if every else kept))
         self._note_stops(t, block.alpha[:m], qpos, kept)
 
     def _note_stops(self, t: np.ndarray, alpha: np.ndarray, qpos: np.ndarray, kept: np.ndarray) -> None:

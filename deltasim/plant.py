@@ -59,6 +59,15 @@ def platform_tilt_from_pose(pose: np.ndarray) -> np.ndarray:
     return 2.0 * np.arccos(w)
 
 
+def platform_largest_tilt_deg(pose: np.ndarray, kept: np.ndarray | None) -> np.ndarray:
+    """Per run, the largest platform tilt (deg) over the kept steps of poses (steps, runs, 7):
+    `platform_tilt_from_pose` is 2·acos(w), decreasing in w, so only the smallest w needs the acos."""
+    q = pose[..., 3:7]
+    w = np.abs(q[..., 1]) / np.linalg.norm(q, axis=-1)  # as there: acos is ill-conditioned near 1
+    w = w if kept is None else np.where(kept, w, 1.0)  # a step that does not count: no tilt
+    return np.degrees(2.0 * np.arccos(np.minimum(1.0, np.min(w, axis=0))))
+
+
 def loop_closure_from_violation(violation: np.ndarray) -> np.ndarray:
     """Largest loop opening (m) from the connect constraints' violations (..., 3·n_loops)."""
     v = np.asarray(violation)
@@ -86,12 +95,19 @@ LOOP_SENSOR_PREFIX = "loop_"
 ``loop_platform_joint1a``, ...): MuJoCo's own positions of what each connect constraint ties."""
 
 
-def _compile(scene_path: Path, payload_kg: float, offset_m: tuple[float, float, float], loop_sensors: bool) -> mujoco.MjModel:
-    """The plant's MuJoCo model: the scene, with a payload if `payload_kg` > 0, and with the loops'
-    end-point sensors if asked (they observe, and change nothing of the dynamics)."""
-    if payload_kg <= 0 and not loop_sensors:
+def _compile(scene_path: Path, payload_kg: float, offset_m: tuple[float, float, float], loop_sensors: bool,
+             textures: bool = True) -> mujoco.MjModel:
+    """The plant's MuJoCo model: the scene, with a payload if `payload_kg` > 0, with the loops'
+    end-point sensors if asked (they observe, and change nothing of the dynamics), and without the
+    scene's textures if not `textures` (5 MB of pixels, read only to draw)."""
+    if payload_kg <= 0 and not loop_sensors and textures:
         return mujoco.MjModel.from_xml_path(str(scene_path))
     spec = mujoco.MjSpec.from_file(str(scene_path))
+    if not textures:
+        for material in spec.materials:
+            material.textures = [""] * len(material.textures)
+        for texture in list(spec.textures):
+            spec.delete(texture)
     if payload_kg > 0:
         _add_payload(spec, payload_kg, offset_m)
     if loop_sensors:
@@ -173,6 +189,9 @@ class DeltaPlant:
     loop_sensors
         Add `framepos` sensors at both ends of every loop (`LOOP_SENSOR_PREFIX`), so that a
         rollout's sensor data carries the loops' closure (`deltasim.lockstep`).
+    textures
+        Keep the scene's textures (skybox, floor: 5 MB a model); False for plants that are never
+        drawn (`PlantBatch`), whose physics is the same.
     substeps
         Physics steps per `step` call (the control period is ``substeps * model timestep``).
     """
@@ -187,6 +206,7 @@ class DeltaPlant:
         shoulder_viscous_nms: float = 0.0,
         shoulder_coulomb_nm: float = 0.0,
         loop_sensors: bool = False,
+        textures: bool = True,
     ):
         if not (math.isfinite(payload_kg) and payload_kg >= 0):
             raise ConfigError(f"payload mass must be >= 0 kg, got {payload_kg!r}")
@@ -202,7 +222,7 @@ class DeltaPlant:
         self.kinematics = DeltaKinematics(geometry)
         self.payload_kg = float(payload_kg)
         self.substeps = int(substeps)
-        self.model = _compile(scene, payload_kg, payload_offset_m, loop_sensors)
+        self.model = _compile(scene, payload_kg, payload_offset_m, loop_sensors, textures)
         m = self.model
         self._shoulder_qpos = np.array([m.jnt_qposadr[m.joint(f"shoulder{i}").id] for i in (1, 2, 3)])
         self._shoulder_dof = np.array([m.jnt_dofadr[m.joint(f"shoulder{i}").id] for i in (1, 2, 3)])
@@ -431,7 +451,8 @@ class PlantBatch:
     carried per run (this step's acceleration, from the velocity change; the exact one is not
     among rollout's outputs), so a run does not depend on which thread stepped it before. Loop
     closure comes from the `framepos` sensors at both ends of every loop (`LOOP_SENSOR_PREFIX`),
-    the positions MuJoCo's constraint rows subtract.
+    the positions MuJoCo's constraint rows subtract. The models carry no textures (never drawn):
+    B copies of 5 MB of pixels would cost more to make than the batch's set-up otherwise.
 
     Parameters
     ----------
@@ -447,7 +468,7 @@ class PlantBatch:
         from mujoco import rollout
 
         self.b = len(variants)
-        self.base = DeltaPlant(geometry, model_dir=model_dir, loop_sensors=True)
+        self.base = DeltaPlant(geometry, model_dir=model_dir, loop_sensors=True, textures=False)
         """The plant of a run without payload or friction: kinematics, shapes and the start state."""
         base, m = self.base, self.base.model
         self._models, self._layouts = self._models_of(geometry, model_dir, variants)
@@ -489,7 +510,7 @@ class PlantBatch:
             if v not in cache:
                 if v.payload_kg > 0:
                     if template is None:
-                        template = DeltaPlant(geometry, model_dir=model_dir, payload_kg=1.0, loop_sensors=True)
+                        template = DeltaPlant(geometry, model_dir=model_dir, payload_kg=1.0, loop_sensors=True, textures=False)
                     model = payload_variant(template, v.payload_kg, v.payload_offset_m)
                 elif v.shoulder_viscous_nms or v.shoulder_coulomb_nm:
                     model = copy.copy(self.base.model)

@@ -84,6 +84,22 @@ def test_a_payload_variant_is_the_compiled_model_field_for_field():
                 np.testing.assert_array_equal(getattr(variant, name), value, err_msg=name)
 
 
+def test_a_plant_without_textures_steps_bit_for_bit_as_the_drawn_one():
+    """PlantBatch's models leave the scene's textures out: the same physics, 5 MB less a model."""
+    start = np.array([0.02, -0.01, 0.40])
+    drawn, bare = DeltaPlant(payload_kg=2.0, loop_sensors=True), DeltaPlant(payload_kg=2.0, loop_sensors=True, textures=False)
+    assert drawn.model.ntex == 2 and bare.model.ntex == 0 and bare.model.nbuffer < drawn.model.nbuffer / 10
+    for plant in (drawn, bare):
+        plant.reset(start)
+    at_start = bare.data.qpos.copy()
+    torque = drawn.holding_torque_nm(start) + np.array([0.3, -0.2, 0.1])
+    for _ in range(200):
+        drawn.step(torque)
+        bare.step(torque)
+    assert np.array_equal(drawn.data.qpos, bare.data.qpos) and np.array_equal(drawn.data.sensordata, bare.data.sensordata)
+    assert np.abs(bare.data.qpos - at_start).max() > 1e-4  # it moved, so equality means something
+
+
 def test_a_plant_batch_steps_each_run_as_its_own_plant_does():
     """PlantBatch (one rollout call per layout and step) against one DeltaPlant per variant, under
     each plant's holding torque plus a small push, 300 steps: the same qpos to 1e-9 (MuJoCo's own
