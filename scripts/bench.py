@@ -406,22 +406,40 @@ def fmu_costs(traj: str, repeat: int) -> dict[tuple[str, float], float]:
 
 
 # -- 11. the 1000-sample x 2-controller T1 campaign -----------------------------------------------------
-def campaign_wall_time(physics_s: float, workers: int) -> None:
+def raw_physics_on_cores(workers: int, steps: int = 20000) -> float:
+    """Seconds per mj_step (section 1's measure) with `workers` processes stepping at once, as the
+    campaign's workers do: the mean of the processes' own figures."""
+    code = f"import sys; sys.path.insert(0, {str(Path(__file__).resolve().parent)!r}); import bench; print(bench.raw_physics(0.0, {steps}))"
+    processes = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True) for _ in range(workers)]
+    return float(np.mean([float(p.communicate()[0]) for p in processes]))
+
+
+def campaign_wall_time(workers: int) -> None:
     """Section 11: `deltasim campaign examples/campaigns/throughput.toml` as a process, its wall time
-    against the physics floor (its run-steps times raw mj_step, spread over the workers)."""
+    against the physics floor: its run-steps times raw mj_step, spread over the workers. The machine's
+    speed drifts by tens of percent within minutes, so raw mj_step is measured on the same number of
+    cores just before and just after the campaign, and the floor is given for both."""
     from deltasim.trajectory import named_trajectory
 
     spec = Path(__file__).resolve().parent.parent / "examples" / "campaigns" / "throughput.toml"
     steps = (int(math.ceil(named_trajectory("T1").duration_s / 1e-3 - 1e-9)) + 1) * 2000
-    floor = steps * physics_s / workers
     console = Path(sys.executable).with_name("deltasim")
+    before = raw_physics_on_cores(workers)
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         subprocess.run([str(console), "campaign", str(spec), "--out", str(Path(tmp) / "c"), "--workers", str(workers)],
                        check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         wall = time.perf_counter() - start
+        session = json.loads((Path(tmp) / "c" / "campaign.json").read_text())["sessions"][-1]
+    after = raw_physics_on_cores(workers)
     print(f"\n11. the 1000-sample x 2-controller T1 campaign (examples/campaigns/throughput.toml, {steps / 1e6:.1f} M run-steps, {workers} workers)")
-    print(f"   {wall / 60:5.2f} min wall (aim <= 6 min); physics floor {floor / 60:5.2f} min; ratio {wall / floor:4.2f} (aim <= 1.4)")
+    print(f"   {wall / 60:5.2f} min wall (aim <= 6 min), of which tasks {session['wall_time_s'] / 60:5.2f} min")
+    for label, physics_s in (("before", before), ("after", after)):
+        floor = steps * physics_s / workers
+        print(f"   raw mj_step on {workers} cores {label:6s} {physics_s * 1e6:5.2f} us: physics floor {floor / 60:5.2f} min, ratio {wall / floor:4.2f} (aim <= 1.4)")
+    per_run_step = session["task_cpu_time_s"] / steps
+    print(f"   the tasks' CPU time: {per_run_step * 1e6:5.2f} us per run-step = {per_run_step / (0.5 * (before + after)):4.2f}x raw mj_step "
+          "(set-up, lockstep Python and physics; the floor's ratio without the start, the report and idle cores)")
 
 
 # -- 10. Dask overhead against a bare process pool ----------------------------------------------------
@@ -516,12 +534,16 @@ def main() -> None:
     parser.add_argument("--dask", action="store_true", help="also measure Dask's overhead against a process pool (section 10)")
     parser.add_argument("--campaign", action="store_true", help="also run the 1000-sample x 2-controller T1 campaign (section 11, ~5 min)")
     parser.add_argument("--only-dask", action="store_true", help="only section 10")
+    parser.add_argument("--only-campaign", action="store_true", help="only section 11")
     parser.add_argument("--dask-samples", type=int, default=16, help="samples of the section-10 campaign (x 2 controllers)")
     parser.add_argument("--dask-chunk", type=int, default=4, help="samples per task in section 10")
     parser.add_argument("--dask-repeat", type=int, default=3)
     args = parser.parse_args()
     if args.only_dask:
         print_dask_overhead(args.jobs, args.dask_samples, args.dask_chunk, args.dask_repeat)
+        return
+    if args.only_campaign:
+        campaign_wall_time(args.jobs)
         return
 
     from deltasim.plant import DeltaPlant
@@ -596,7 +618,7 @@ def main() -> None:
     if args.dask:
         print_dask_overhead(args.jobs, args.dask_samples, args.dask_chunk, args.dask_repeat)
     if args.campaign:
-        campaign_wall_time(physics, args.jobs)
+        campaign_wall_time(args.jobs)
 
 
 if __name__ == "__main__":
