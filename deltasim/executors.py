@@ -240,9 +240,16 @@ WORKER_CONFIG = {
     # A/B on this noisy machine); without it Dask's wall-time overhead measured +3.5 and +6.8 %
     # against +9.2 and +12.2 % before. A campaign's workers live as long as the campaign.
     "distributed.nanny.pre-spawn-environ": {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1},
+    # The workers' and nannies' periodic callbacks wake their event loops (and take the GIL from
+    # the task) 50 times a second to time the loop, 10 times to read the memory, twice for the
+    # dashboard's monitor; once a second (or two) is plenty for tasks of seconds to minutes.
+    "distributed.admin.tick.interval": "1s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.admin.system-monitor.interval": "2s",
 }
 """Dask configuration of the workers deltasim starts; for workers started by hand the same is
-``DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False`` in their environment (docs/cluster.md)."""
+``DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False``, ``DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL=1s`` and so on
+in their environment (docs/cluster.md)."""
 
 
 class DaskExecutor:
