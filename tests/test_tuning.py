@@ -168,12 +168,20 @@ def test_gains_for_crossover_places_the_loop_shape(w_c, lam, mu, pm, slope):
 
 
 def test_committed_tuned_gains_are_the_tuner_output(preset_result):
-    # deltasim/data/gains/tuned.json was written by `deltasim tune --crossover-rad-s 190 --write`; the tuner
-    # is deterministic (grid starts, SLSQP): same gains to 1e-6 relative (allowing for BLAS
-    # differences between machines).
+    # deltasim/data/gains/tuned.json was written by `deltasim tune --crossover-rad-s 190 --write`. The
+    # tuner is deterministic on one machine (grid starts, SLSQP), but its optimum is flat along k_i:
+    # on another CPU's BLAS kernels SLSQP stops elsewhere on that ridge (measured: k_i 0.6 % apart,
+    # the same phase margin within 0.001 deg). So the committed gains must be the tuner's within
+    # 1 % each, and its loop within 0.01 deg of phase margin, 0.01 % of crossover and 0.01 % of ISE.
+    from deltasim.control.tuning import evaluate_gains, evaluate_sampled_loop
+
     tuned = load_gains("fopid", "tuned")
     for name in ("kp", "ki", "kd", "lam", "mu"):
-        assert getattr(tuned, name) == pytest.approx(getattr(preset_result.gains, name), rel=1e-6)
+        assert getattr(tuned, name) == pytest.approx(getattr(preset_result.gains, name), rel=1e-2)
+    committed, found = evaluate_gains(tuned), evaluate_gains(preset_result.gains)
+    assert committed.phase_margin_deg == pytest.approx(found.phase_margin_deg, abs=1e-2)
+    assert committed.crossover_rad_s == pytest.approx(found.crossover_rad_s, rel=1e-4)
+    assert evaluate_sampled_loop(tuned).ise_s == pytest.approx(evaluate_sampled_loop(preset_result.gains).ise_s, rel=1e-4)
     assert load_gains("iopid", "tuned") == IOPIDGains.from_pole_placement(1.0, 80.0, 0.5)
 
 
