@@ -6,10 +6,10 @@ STAMP := $(VENV)/.installed
 
 .PHONY: run test lint bench model reproduce compare clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[test,video,rl,fmi,cluster]'
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[test,video,rl,fmi,cluster]'
 	touch $(STAMP)
 
 run: $(STAMP)
