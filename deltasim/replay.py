@@ -68,16 +68,13 @@ METRICS_RELATIVE_TOLERANCE = 1e-12
 """Replay indexes are computed from the exact floats the run logged, so they agree to round-off."""
 
 
-def has_display() -> bool:
-    """True when an X11 or Wayland display is available for the MuJoCo viewer."""
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-
-
-if not has_display():
+if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):  # `deltasim.viewer.has_display`, before mujoco is imported
     # MuJoCo picks its OpenGL backend when it is first imported; headless, only EGL works here.
     os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco  # noqa: E402
+
+from deltasim.viewer import default_camera, has_display, open_viewer, require_display  # noqa: E402
 
 
 # -- what a log holds --------------------------------------------------------------------------
@@ -206,21 +203,6 @@ def add_path(scene, points: np.ndarray, rgba, radius_m: float = PATH_RADIUS_M) -
         scene.ngeom += 1
 
 
-def default_camera(plant) -> mujoco.MjvCamera:
-    from deltasim.geometry import base_to_world
-    from deltasim.kinematics import home_position_m
-
-    cam = mujoco.MjvCamera()
-    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-    # Look between the base and a little below home, from the front-right, slightly above.
-    home_world = base_to_world(plant.geometry, home_position_m())
-    cam.lookat[:] = (0.0, 0.0, 0.5 * (home_world[2] + plant.geometry.base_height_m) - 0.05)
-    cam.distance = 1.2
-    cam.azimuth = 135.0
-    cam.elevation = -15.0
-    return cam
-
-
 def offscreen_renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Renderer:
     from mujoco.rendering.classic import gl_context
 
@@ -307,13 +289,18 @@ def check_video_options(fps: float, width: int, height: int, speed: float) -> No
 
 # -- viewer ------------------------------------------------------------------------------------
 def view(run, speed: float = 1.0, robot_dir: str | Path | None = None) -> None:
-    """Replay in the MuJoCo viewer at real time × speed; the last pose stays until the window closes."""
+    """Replay in the MuJoCo viewer at real time × speed; the last pose stays until the window closes.
+
+    Raises
+    ------
+    ConfigError
+        If there is no display the viewer can open (`deltasim.viewer.require_display`), or the speed is not positive.
+    """
     if not (math.isfinite(speed) and speed > 0):
         raise ConfigError(f"--speed must be a positive number, got {speed!r}")
     if len(run) == 0:
         raise LogError(f"{run.path}: holds no control step; nothing to replay")
-    import mujoco.viewer
-
+    require_display("render offscreen instead with --video out.mp4")
     plant = _replay_plant(run, robot_dir)
     frame_rate_hz = 60.0
     steps = video_frame_steps(run.time_s, frame_rate_hz, speed, log_duration_s(run))
@@ -321,7 +308,7 @@ def view(run, speed: float = 1.0, robot_dir: str | Path | None = None) -> None:
         steps = np.append(steps, len(run) - 1)
     qpos = replay_qpos(plant, run.alpha_rad[steps], run.platform_position_mm[steps])
     _, reference_world = path_points_world(plant, run.reference_position_mm)
-    with mujoco.viewer.launch_passive(plant.model, plant.data) as viewer:
+    with open_viewer(plant.model, plant.data, default_camera(plant)) as viewer:
         with viewer.lock():
             viewer.user_scn.ngeom = 0
             add_path(viewer.user_scn, reference_world, REFERENCE_RGBA)

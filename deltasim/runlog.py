@@ -46,12 +46,22 @@ _SIGNALS_HELD = {signal.SIGINT}
 class RunLog:
     """The log of the run whose loop fills `record` and `body_poses`, in this process:
     `RunLogWriter` for the per-step channels, `SceneLogger` for ``/tf`` and ``/scene`` (none
-    without a model; the reference path is ``record.reference_position_mm``, filled already)."""
+    without a model; the reference path is ``record.reference_position_mm``, filled already).
+    With `live` (a `deltasim.live.LiveAddress`) the writer is a `deltasim.live.LiveRunLogWriter`:
+    the same log, every message also streamed to Foxglove."""
 
     def __init__(self, path: str | os.PathLike, metadata: Mapping[str, Any], record: StepRecord, body_poses: BodyPoses,
-                 model=None, geometry=None):
+                 model=None, geometry=None, live=None):
         self.record, self.body_poses = record, body_poses
-        self.writer = RunLogWriter(path, metadata)
+        self.writer: Any = RunLogWriter(path, metadata)
+        if live is not None:  # a `deltasim.live.LiveAddress`: every message is also streamed to Foxglove
+            from deltasim.live import LiveRunLogWriter, LiveServer
+
+            try:
+                self.writer = LiveRunLogWriter(self.writer, LiveServer(live), metadata)
+            except BaseException:
+                self.writer.close(complete=False, reason="the live server could not start")
+                raise
         self.scene = None
         if model is not None:
             from deltasim.foxglove import SceneLogger
@@ -198,18 +208,24 @@ def can_fork() -> bool:
 
 
 def open_run_log(path: str | Path, metadata: Mapping[str, Any], record: StepRecord, body_poses: BodyPoses, model=None,
-                 geometry=None, in_child: bool | None = None) -> RunLog | ForkedRunLog:
+                 geometry=None, in_child: bool | None = None, live=None) -> RunLog | ForkedRunLog:
     """The log of a run at `path` (see `RunLog`), in a forked child if `in_child` (None: `can_fork()`);
-    then `record` and `body_poses` must be in shared memory (``allocate(..., shared=True)``)."""
+    then `record` and `body_poses` must be in shared memory (``allocate(..., shared=True)``).
+    With `live` (a `deltasim.live.LiveAddress`), streamed live from where it is written (in this
+    process if foxglove-sdk is loaded here already)."""
     if in_child is None:
         in_child = can_fork()
+    if live is not None:
+        live.check_available()  # here, in the loop's process: a taken port is an error before the run
+        # foxglove-sdk's runtime threads, once started here, would be missing in a forked child (it would hang)
+        in_child = in_child and "foxglove._foxglove_py" not in sys.modules
     if not in_child:
-        return RunLog(path, metadata, record, body_poses, model, geometry)
+        return RunLog(path, metadata, record, body_poses, model, geometry, live)
     if not (record.shared and is_shared(body_poses.xpos_m) and is_shared(body_poses.xquat)):
         raise ValueError("open_run_log: a log in a child needs the record and body poses in shared memory")
     from deltasim.outputs import partial_path
 
-    return ForkedRunLog(lambda: RunLog(path, metadata, record, body_poses, model, geometry), path, partial_path(path))
+    return ForkedRunLog(lambda: RunLog(path, metadata, record, body_poses, model, geometry, live), path, partial_path(path))
 
 
 def _receive(sock: socket.socket) -> tuple | None:

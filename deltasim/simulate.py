@@ -373,7 +373,7 @@ class ClosedLoop:
     and ``loop.recorder.finish_block(len(reference))`` after the last step. The plant must be at
     the reference's start (``plant.reset(reference.position_m[0])``) when the loop is built.
     With `log_path`, the run is logged to MCAP with `metadata` as its /metadata (the caller
-    closes ``loop.log``; `log_in_child` as in `deltasim.runlog.open_run_log`).
+    closes ``loop.log``; `log_in_child` and `live` as in `deltasim.runlog.open_run_log`).
 
     Raises
     ------
@@ -383,7 +383,7 @@ class ClosedLoop:
 
     def __init__(self, config: RunConfig, plant: DeltaPlant, reference: JointReference, log_path: str | Path | None = None,
                  metadata: dict | None = None, progress: Callable[[float], None] | None = None,
-                 log_in_child: bool | None = None):
+                 log_in_child: bool | None = None, live=None):
         n = len(reference)
         in_child = log_path is not None and (can_fork() if log_in_child is None else log_in_child)
         record = StepRecord.allocate(reference.t_s, shared=in_child)  # a forked log child reads it where the loop writes it
@@ -399,7 +399,8 @@ class ClosedLoop:
         self.reference, self.record = reference, record
         self.sensors = _Sensors(plant, record, pose, config.scenario, config.seed, config.dt_s)
         self.actuators = _Actuators(plant, record, config.scenario, config.dt_s)
-        self.log = open_run_log(log_path, metadata or {}, record, body_poses, plant.model, config.geometry, in_child) if log_path is not None else None
+        self.log = (open_run_log(log_path, metadata or {}, record, body_poses, plant.model, config.geometry, in_child, live)
+                    if log_path is not None else None)
         self.recorder = _Recorder(plant, record, pose, body_poses, self.sensors, self.actuators, self.log, progress)
 
     def indexes(self) -> dict:
@@ -559,6 +560,7 @@ def simulate(
     plant: DeltaPlant | None = None,
     controller: Any | None = None,
     log_in_child: bool | None = None,
+    live=None,
 ) -> RunResult:
     """Run the closed loop for `config`: sense → control → act → record, once per control step.
 
@@ -578,6 +580,9 @@ def simulate(
         ``config.controller``.
     log_in_child
         Write the log from a forked child process (None: where one pays, `deltasim.runlog.can_fork`).
+    live
+        A `deltasim.live.LiveAddress`: stream the log's channels to Foxglove from there while they
+        are written (needs `log_path`).
 
     Raises
     ------
@@ -594,8 +599,10 @@ def simulate(
     n = len(reference)
     plant.reset(reference.position_m[0])
     running, identity = build_controller(config, plant, reference, controller)
+    if live is not None and log_path is None:
+        raise ConfigError("a live stream is the log's: give a log path")
     loop = ClosedLoop(config, plant, reference, log_path, run_metadata(config, identity) if log_path is not None else None, progress,
-                      log_in_child)
+                      log_in_child, live)
     record, writer, recorder = loop.record, loop.log, loop.recorder
     sense, control, act, record_step = loop.sensors.sense, running.torque_at, loop.actuators.act, recorder.record_step
 

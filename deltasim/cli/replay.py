@@ -12,10 +12,13 @@ from deltasim.cli.common import ExitCode, add_robot_argument, output_folder, pat
 def add_parser(sub) -> None:
     """Register ``deltasim replay`` on the CLI's subparsers."""
     p = sub.add_parser(
-        "replay", help="replay a run log: MuJoCo viewer, --video, --plot, --metrics, --info",
-        description="Replay a run from its MCAP log alone. Without --video/--plot/--metrics/--info "
+        "replay", help="replay a run log: MuJoCo viewer (--view), --video, --plot, --metrics, --info",
+        description="Replay a run from its MCAP log alone. --view (the default without --video/--plot/--metrics/--info): "
                     "the MuJoCo viewer shows the motion (needs a display).")
     p.add_argument("log", type=path_type, help="run log (.mcap) written by `deltasim run`")
+    p.add_argument("--view", action="store_true",
+                   help="show the motion in MuJoCo's viewer at --speed x real time, the last pose until the window is closed "
+                        "(needs a display; the default when no other mode is given)")
     p.add_argument("--video", type=path_type, metavar="OUT.mp4", help="render the run offscreen to an MP4 file")
     p.add_argument("--fps", type=float, default=30.0, help="video frame rate (default %(default)g frames/s)")
     p.add_argument("--width", type=int, default=640, help="video width in pixels, even (default %(default)s)")
@@ -30,7 +33,7 @@ def add_parser(sub) -> None:
 
 
 def handle(args: argparse.Namespace) -> ExitCode:
-    """Run the selected modes in order (info, metrics, plot, video), or the viewer if none."""
+    """Run the selected modes in order (info, metrics, plot, video, viewer); the viewer if none is given."""
     from deltasim import replay
     from deltasim.errors import LogError
     from deltasim.plant import route_mujoco_warnings_to_logging
@@ -40,7 +43,12 @@ def handle(args: argparse.Namespace) -> ExitCode:
     if args.video is not None:  # before reading: a long log need not be read to learn the size is odd
         replay.check_video_options(args.fps, args.width, args.height, args.speed)
     run = replay.read_log(log_path)
-    if args.robot is not None or args.video is not None or not (args.info or args.metrics or args.plot):
+    view = args.view or not (args.info or args.metrics or args.plot or args.video is not None)
+    if view:
+        from deltasim.viewer import require_display
+
+        require_display("render offscreen instead with --video out.mp4")  # before reading: no window, no work
+    if args.robot is not None or args.video is not None or view:
         from deltasim.robot import robot_of_run
 
         robot_of_run(run.metadata, args.robot, where=str(log_path))  # the log's robot, found before any work
@@ -69,11 +77,7 @@ def handle(args: argparse.Namespace) -> ExitCode:
                                                    robot_dir=args.robot)
         print(f"video:   {path} ({frames} frames, {args.width}x{args.height} at {args.fps:g} fps, "
               f"speed {args.speed:g}; rendered in {wall_s:.1f} s)")
-    if not (args.info or args.metrics or args.plot or args.video is not None):
-        if not replay.has_display():
-            print("deltasim: no display (DISPLAY is not set) for the MuJoCo viewer; "
-                  "render offscreen instead with --video out.mp4", file=sys.stderr)
-            return ExitCode.INPUT
+    if view:
         replay.view(run, args.speed, robot_dir=args.robot)
     return status
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 from deltasim.cli.common import (
@@ -42,9 +43,15 @@ def add_parser(sub) -> None:
     p.add_argument("--out", type=path_type, default=Path("runs"), help="output folder (default %(default)s)")
     p.add_argument("--plot", action="store_true", help="also write Figs. 10-13 for the run as PNG")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    watch = p.add_argument_group("watching it run (docs/live.md)")
+    watch.add_argument("--live", nargs="?", const="", default=None, metavar="HOST:PORT",
+                       help="stream the log's channels to Foxglove over its WebSocket protocol while the run goes "
+                            "(default address 127.0.0.1:8765; needs the live extra)")
+    watch.add_argument("--realtime", action="store_true", help="pace the run to the wall clock (one simulated second per second)")
+    watch.add_argument("--view", action=_ViewAction, help="show the run in MuJoCo's viewer as it goes (needs a display)")
     add_robot_argument(p)
     add_scenario_arguments(p)
-    p.set_defaults(handler=handle)
+    p.set_defaults(handler=handle, renders=False)
 
 
 def handle(args: argparse.Namespace) -> ExitCode:
@@ -58,6 +65,11 @@ def handle(args: argparse.Namespace) -> ExitCode:
     from deltasim.trajectory import resolve_trajectory
 
     route_mujoco_warnings_to_logging()
+    live = _live_address(args.live)
+    if args.view:
+        from deltasim.viewer import require_display
+
+        require_display("run without --view, or watch it in Foxglove with --live")
     ControllerSpec(args.ctrl).check()
     parse_controller_args(args.ctrl_args)
     scenario = scenario_from_args(args, args.condition, args.scenario)  # checks the values before the plant uses one
@@ -71,8 +83,11 @@ def handle(args: argparse.Namespace) -> ExitCode:
     settings = run_settings(config, plant)
     files = RunFiles(output_folder(args.out), config.run_name)
     progress = progress_bar(config.run_name, not args.quiet and sys.stderr.isatty())
-    with files.lock():
-        result = simulate_into(files, config, settings, plant=plant, progress=progress)
+    with files.lock(), _watchers(args, plant, trajectory.duration_s, progress) as progress:
+        if live is not None:
+            live.check_available()
+            print(f"deltasim: live: {live.url} (in Foxglove: Open connection -> Foxglove WebSocket)", file=sys.stderr, flush=True)
+        result = simulate_into(files, config, settings, plant=plant, progress=progress, live=live)
         log_path, metrics_path = files.log, files.metrics
         if args.plot:
             from deltasim.plots import plot_run
@@ -94,3 +109,44 @@ def handle(args: argparse.Namespace) -> ExitCode:
         for path in figures:
             print(f"figure:  {path}")
     return ExitCode.OK
+
+
+class _ViewAction(argparse.Action):
+    """``--view``: also marks the command as one that draws (MuJoCo then keeps its OpenGL backend)."""
+
+    def __init__(self, option_strings, dest, **kwargs):
+        super().__init__(option_strings, dest, nargs=0, default=False, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, True)
+        namespace.renders = True
+
+
+def _live_address(text: str | None):
+    """The `LiveAddress` of ``--live`` (None without it); a warning line when others can connect."""
+    if text is None:
+        return None
+    from deltasim.live import LiveAddress
+
+    address = LiveAddress.parse(text)
+    if not address.is_loopback:
+        print(f"deltasim: warning: --live {address.host}: the live server accepts connections from other machines "
+              "(the Foxglove WebSocket protocol has no authentication)", file=sys.stderr)
+    return address
+
+
+@contextmanager
+def _watchers(args: argparse.Namespace, plant, duration_s: float, progress):
+    """The progress callback with real-time pacing and the viewer, if asked for; the viewer closes on leaving."""
+    from deltasim.pacing import RealTimePacer, chain
+
+    viewer = None
+    if args.view:
+        from deltasim.viewer import RunViewer
+
+        viewer = RunViewer(plant)
+    try:
+        yield chain(progress, RealTimePacer(duration_s) if args.realtime else None, viewer)
+    finally:
+        if viewer is not None:
+            viewer.close()
