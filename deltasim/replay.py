@@ -42,6 +42,7 @@ __all__ = [
     "has_display",
     "log_duration_s",
     "metrics_file_for",
+    "plant_of_log",
     "read_log",
     "read_recorded_indexes",
     "render_video",
@@ -139,17 +140,28 @@ def video_frame_steps(time_s: np.ndarray, fps: float, speed: float, duration_s: 
 
 
 def _replay_plant(run, robot_dir=None):
-    """The plant the run simulated: its robot (`deltasim.robot.robot_of_run`) with its payload."""
+    """The plant the run simulated (`plant_of_log`)."""
+    return plant_of_log(run.metadata, robot_dir, where=str(run.path))
+
+
+def plant_of_log(metadata, robot_dir=None, where: str = "log"):
+    """The plant a logged run simulated, from its metadata: its robot (`deltasim.robot.robot_of_run`) with its payload.
+
+    Raises
+    ------
+    LogError
+        If the metadata names no usable robot or scenario.
+    """
     from deltasim.plant import DeltaPlant
     from deltasim.robot import robot_of_run
     from deltasim.scenarios import Scenario
 
-    meta = run.metadata if isinstance(run.metadata, dict) else {}
-    robot = robot_of_run(meta, robot_dir, where=str(run.path))
+    meta = metadata if isinstance(metadata, dict) else {}
+    robot = robot_of_run(meta, robot_dir, where=where)
     try:
         scenario = Scenario.from_dict(meta["scenario"]) if "scenario" in meta else Scenario()
     except (TypeError, ValueError) as exc:
-        raise LogError(f"{run.path}: metadata does not describe a plant: {str(exc).splitlines()[0]}") from None
+        raise LogError(f"{where}: metadata does not describe a plant: {str(exc).splitlines()[0]}") from None
     return DeltaPlant(robot.geometry, model_dir=robot.path, payload_kg=scenario.plant_payload_kg)
 
 

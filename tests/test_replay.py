@@ -225,7 +225,11 @@ class _FakeViewer:
     def __init__(self, model, data, frames):
         self.model, self.data, self.frames_left = model, data, frames
         self.user_scn = mujoco.MjvScene(model, maxgeom=5000)
+        self.cam = mujoco.MjvCamera()
         self.shown = []
+
+    def close(self):
+        self.frames_left = 0
 
     def __enter__(self):
         return self
@@ -254,11 +258,13 @@ def test_viewer_mode_drives_the_model_from_the_log(monkeypatch, run_files):
     log, _, result = run_files
     created = {}
 
-    def launch_passive(model, data):
+    def launch_passive(model, data, **options):
         created["viewer"] = _FakeViewer(model, data, frames=400)
         return created["viewer"]
 
     monkeypatch.setenv("DISPLAY", ":99")
+    monkeypatch.setattr("deltasim.viewer.require_display", lambda alternative="": None)
+    monkeypatch.setattr("deltasim.replay.require_display", lambda alternative="": None)
     monkeypatch.setattr(mujoco.viewer, "launch_passive", launch_passive)
     monkeypatch.setattr("time.sleep", lambda s: None)
     # a fast clock: 1/60 s of replay per frame, so 400 frames cover the 1.3 s run at 10x speed
