@@ -197,7 +197,7 @@ def urdf_of_model(model, model_dir: str | os.PathLike, name: str = "delta") -> s
             kind = int(model.geom_type[g])
             size = model.geom_size[g]
             pos, quat = model.geom_pos[g].copy(), model.geom_quat[g].copy()
-            shape = None
+            shape: tuple[str, dict[str, str]] | None = None
             if kind == mujoco.mjtGeom.mjGEOM_MESH:
                 mesh = int(model.geom_dataid[g])
                 file, scale = meshes[model.mesh(mesh).name]
@@ -222,7 +222,7 @@ def urdf_of_model(model, model_dir: str | os.PathLike, name: str = "delta") -> s
             visual = ET.SubElement(link, "visual", name=model.geom(g).name or f"geom{g}")
             _origin(visual, pos, quat)
             geometry = ET.SubElement(visual, "geometry")
-            ET.SubElement(geometry, shape[0], **shape[1])
+            ET.SubElement(geometry, shape[0], attrib=shape[1])
             mat = int(model.geom_matid[g])
             rgba = model.mat_rgba[mat] if mat >= 0 else model.geom_rgba[g]
             material = ET.SubElement(visual, "material", name=model.material(mat).name if mat >= 0 else f"geom{g}")
@@ -232,16 +232,16 @@ def urdf_of_model(model, model_dir: str | os.PathLike, name: str = "delta") -> s
         joints = [j for j in range(model.njnt) if int(model.jnt_bodyid[j]) == b]
         child = model.body(b).name
         if not joints:
-            kind, joint_name = "fixed", f"{child}_fixed"
+            joint_kind, joint_name = "fixed", f"{child}_fixed"
         elif int(model.jnt_type[joints[0]]) == mujoco.mjtJoint.mjJNT_HINGE:
-            kind, joint_name = "revolute", model.joint(joints[0]).name
+            joint_kind, joint_name = "revolute", model.joint(joints[0]).name
         else:  # ball or free: URDF has no ball joint
-            kind, joint_name = "floating", model.joint(joints[0]).name
-        joint = ET.SubElement(robot, "joint", name=joint_name, type=kind)
+            joint_kind, joint_name = "floating", model.joint(joints[0]).name
+        joint = ET.SubElement(robot, "joint", name=joint_name, type=joint_kind)
         ET.SubElement(joint, "parent", link=model.body(parent).name if parent else WORLD_FRAME)
         ET.SubElement(joint, "child", link=child)
         _origin(joint, model.body_pos[b], model.body_quat[b])
-        if kind == "revolute":
+        if joint_kind == "revolute":
             j = joints[0]
             ET.SubElement(joint, "axis", xyz=" ".join(f"{v:.9g}" for v in model.jnt_axis[j]))
             low, high = (model.jnt_range[j] if model.jnt_limited[j] else (-math.pi, math.pi))
