@@ -3,13 +3,14 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+EXTRAS := test,video,rl,fmi,cluster,live,ros2
 
-.PHONY: run test lint bench model reproduce compare clean
+.PHONY: run test lint bench model reproduce compare clean constraints
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -c constraints.txt -e '.[test,video,rl,fmi,cluster]'
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[$(EXTRAS)]'
 	touch $(STAMP)
 
 run: $(STAMP)
@@ -35,5 +36,21 @@ reproduce: $(STAMP)
 compare: $(STAMP)
 	$(BIN)/python scripts/compare_controllers.py
 
+# New constraints: the newest versions pip picks in a fresh venv without constraints.txt; the
+# suite (lint and tests) must pass with them before constraints.txt is replaced (atomically).
+CONSTRAINTS_VENV := .venv-constraints
+constraints:
+	rm -rf $(CONSTRAINTS_VENV)
+	$(PYTHON) -m venv $(CONSTRAINTS_VENV)
+	$(CONSTRAINTS_VENV)/bin/pip install --quiet --upgrade pip
+	$(CONSTRAINTS_VENV)/bin/pip install --quiet -e '.[$(EXTRAS)]'
+	$(CONSTRAINTS_VENV)/bin/ruff check .
+	$(CONSTRAINTS_VENV)/bin/mypy
+	MUJOCO_GL=egl $(CONSTRAINTS_VENV)/bin/python -m pytest
+	{ grep '^#' constraints.txt; $(CONSTRAINTS_VENV)/bin/pip freeze --all --exclude-editable --exclude pip | sort -f -t= -k1,1; } > .constraints.txt.tmp
+	mv .constraints.txt.tmp constraints.txt
+	rm -rf $(CONSTRAINTS_VENV)
+	@echo "constraints.txt updated; commit it with the mujoco version it names (docs/installing.md)"
+
 clean:
-	rm -rf $(VENV) runs
+	rm -rf $(VENV) $(CONSTRAINTS_VENV) runs
