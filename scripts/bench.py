@@ -33,9 +33,14 @@ Prints:
     --dask-chunk), side by side; engines started and warmed up outside the timing.
 11. with --campaign: the wall time of ``deltasim campaign examples/campaigns/throughput.toml``
     (1000 samples x 2 controllers on T1) as a process, against its physics floor.
+12. with --live (or --only-live): the loop with the log written by its child (as ``deltasim run``),
+    without and with ``--live`` (no client; a Foxglove WebSocket client in another process
+    subscribed to every channel), per control step against raw mj_step measured before and after,
+    alternated --live-repeat times (needs the live extra).
 
 Usage: python scripts/bench.py [--traj T1] [--ctrl fopid] [--repeat 3] [--process-repeat 5] [--batch] [--jobs 2] [--env-repeat 5] [--no-fmu]
                                [--dask] [--dask-samples 16] [--dask-chunk 4] [--dask-repeat 3] [--only-dask] [--campaign]
+                               [--live] [--only-live] [--live-repeat 3]
 """
 
 from __future__ import annotations
@@ -520,6 +525,96 @@ def print_dask_overhead(workers: int, samples: int, chunk: int, repeat: int) -> 
           f"a task here is {r['task_s']:.1f} s of work, so Dask's own cost is {100 * r['dask_task_s'] / r['task_s']:.3f} % of it")
 
 
+# A Foxglove WebSocket client in its own process (so it takes no GIL from the loop measured): it
+# subscribes to every channel advertised, says "subscribed" once it has all seven, counts the
+# messages until the server closes, and prints the count.
+_LIVE_CLIENT = r"""
+import asyncio, json, sys, websockets
+async def main(url):
+    while True:
+        try:
+            ws = await websockets.connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None, max_queue=None)
+            break
+        except OSError:
+            await asyncio.sleep(0.02)
+    count, subscriptions = 0, 0
+    async with ws:
+        try:
+            async for message in ws:
+                if isinstance(message, str):
+                    document = json.loads(message)
+                    if document["op"] == "advertise":
+                        new = [{"id": subscriptions + i + 1, "channelId": c["id"]} for i, c in enumerate(document["channels"])]
+                        subscriptions += len(new)
+                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+                        if subscriptions >= 7:
+                            print("subscribed", flush=True)
+                elif message[0] == 1:
+                    count += 1
+        except websockets.exceptions.ConnectionClosed:
+            pass
+    print(count, flush=True)
+asyncio.run(main(sys.argv[1]))
+"""
+
+
+def live_loop(traj: str, ctrl: str, mode: str) -> tuple[float, int, int]:
+    """(loop seconds per step, steps, messages a client received) of one run with its log in a
+    child: `mode` "off" (no live stream), "no client" or "client" (one subscribed to everything)."""
+    import socket
+
+    from deltasim.live import LiveAddress
+    from deltasim.simulate import RunConfig, simulate
+    from deltasim.trajectory import named_trajectory
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    client, received = None, 0
+    if mode == "client":
+        client = subprocess.Popen([sys.executable, "-c", _LIVE_CLIENT, f"ws://127.0.0.1:{port}"], stdout=subprocess.PIPE, text=True)
+    waited: list[bool] = []
+
+    def first_block(fraction: float) -> None:  # the client subscribes during the first block (outside the comparison's point)
+        if client is not None and not waited:
+            waited.append(client.stdout.readline().strip() == "subscribed")
+
+    with tempfile.TemporaryDirectory() as tmp:
+        result = simulate(RunConfig(trajectory=named_trajectory(traj), controller=ctrl), log_path=Path(tmp) / "bench.mcap",
+                          log_in_child=True, progress=first_block, live=None if mode == "off" else LiveAddress("127.0.0.1", port))
+    if client is not None:
+        received = int(client.communicate(timeout=60)[0].strip() or 0)
+    return result.loop_wall_time_s / result.steps, result.steps, received
+
+
+def live_section(traj: str, ctrl: str, repeat: int) -> None:
+    import importlib.util
+
+    if importlib.util.find_spec("foxglove") is None:  # not imported here: the log's child starts the server
+        print("\n12. live streaming: skipped (pip install 'deltasim[live]')")
+        return
+    before = raw_physics(0.0, 20000)
+    modes = ("off", "no client", "client")
+    costs: dict[str, list[float]] = {m: [] for m in modes}
+    messages = []
+    for _ in range(repeat):
+        for mode in modes:
+            per_step, steps, received = live_loop(traj, ctrl, mode)
+            costs[mode].append(per_step)
+            if mode == "client":
+                messages.append(received)
+    after = raw_physics(0.0, 20000)
+    physics = min(before, after)
+    print(f"\n12. live streaming to Foxglove ({traj}, {ctrl}, log in a child; loop alone, {repeat} alternated runs each; "
+          f"raw mj_step {before * 1e6:.1f} us before, {after * 1e6:.1f} us after)")
+    for mode in modes:
+        values = costs[mode]
+        label = {"off": "no --live", "no client": "--live, no client", "client": "--live, 1 client, all channels"}[mode]
+        print(f"   {label:32s} {min(values) * 1e6:6.1f} us/step (range {min(values) * 1e6:.1f}-{max(values) * 1e6:.1f}) "
+              f"= {min(values) / physics:4.2f}x raw mj_step")
+    print(f"   the client received {min(messages)}-{max(messages)} messages of a {steps}-step run (3 per step + /tf + latched)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--traj", default=TrajectoryName.T1.value)
@@ -538,7 +633,13 @@ def main() -> None:
     parser.add_argument("--dask-samples", type=int, default=16, help="samples of the section-10 campaign (x 2 controllers)")
     parser.add_argument("--dask-chunk", type=int, default=4, help="samples per task in section 10")
     parser.add_argument("--dask-repeat", type=int, default=3)
+    parser.add_argument("--live", action="store_true", help="also measure the loop with --live (section 12)")
+    parser.add_argument("--only-live", action="store_true", help="only section 12")
+    parser.add_argument("--live-repeat", type=int, default=3, help="alternated runs of each case in section 12")
     args = parser.parse_args()
+    if args.only_live:
+        live_section(args.traj, args.ctrl, max(1, args.live_repeat))
+        return
     if args.only_dask:
         print_dask_overhead(args.jobs, args.dask_samples, args.dask_chunk, args.dask_repeat)
         return
@@ -619,6 +720,8 @@ def main() -> None:
         print_dask_overhead(args.jobs, args.dask_samples, args.dask_chunk, args.dask_repeat)
     if args.campaign:
         campaign_wall_time(args.jobs)
+    if args.live:
+        live_section(args.traj, args.ctrl, max(1, args.live_repeat))
 
 
 if __name__ == "__main__":

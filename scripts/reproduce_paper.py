@@ -7,7 +7,8 @@
 2. ``docs/results.md``: the headline, the FOPID-vs-IOPID verdicts, Tables 5-8 beside the paper's
    and the figures (copied into ``docs/figures/``), and ``docs/results.csv``, the batch's
    ``results.csv`` (every index at full precision), which ``tests/test_golden.py`` pins the
-   nominal runs and the document's tables to;
+   nominal runs and the document's tables to, and ``docs/results.versions.json``, the MuJoCo,
+   NumPy, SciPy and Python versions they were made with;
 3. the README's results section, between ``<!-- results:start -->`` and
    ``<!-- results:end -->``: the headline table and links. Without the markers the README is left
    alone (a message says so).
@@ -32,13 +33,13 @@ from deltasim.cli import ExitCode  # noqa: E402
 from deltasim.executors import default_jobs, make_executor  # noqa: E402
 from deltasim.metrics import load_paper_results  # noqa: E402
 from deltasim.names import TrajectoryName  # noqa: E402
+from deltasim.outputs import write_json  # noqa: E402
 from deltasim.report import (  # noqa: E402
     FIGURES_DIR,
     build_report,
     render_headline,
     write_report,
 )
-from deltasim.scenarios import Scenario  # noqa: E402
 from deltasim.trajectory import named_trajectory  # noqa: E402
 
 START, END = "<!-- results:start -->", "<!-- results:end -->"
@@ -91,6 +92,20 @@ def results_document(out_dir: Path, docs_path: Path, results, paper, wall_s: flo
     return f"{head}\n\n{preamble}\n\n{rest}"
 
 
+def results_versions() -> dict:
+    """The versions the results were made with (``docs/results.versions.json``): the batch's workers run this environment."""
+    import platform
+
+    import mujoco
+    import numpy
+    import scipy
+
+    from deltasim import __version__
+
+    return {"mujoco": mujoco.__version__, "numpy": numpy.__version__, "scipy": scipy.__version__,
+            "python": platform.python_version(), "deltasim": __version__}
+
+
 def replace_section(text: str, section: str) -> str | None:
     """`text` with the part between the markers replaced by `section`, or None if a marker is missing."""
     if START not in text or END not in text or text.index(START) > text.index(END):
@@ -116,7 +131,7 @@ def main(argv=None) -> int:
 
 
 def _reproduce(args, out: Path, executor) -> int:
-    configs = batch_configs([named_trajectory(n) for n in TrajectoryName], scenario=Scenario(), seed=args.seed)
+    configs = batch_configs([named_trajectory(n) for n in TrajectoryName], seed=args.seed)  # the four conditions of Section 5
     started = time.perf_counter()
     print(f"reproduce: {len(configs)} runs on {args.jobs} worker process(es) -> {out}", file=sys.stderr)
     batch = run_batch(configs, out, executor=executor, progress=progress_printer(started=started),
@@ -136,6 +151,8 @@ def _reproduce(args, out: Path, executor) -> int:
     golden = docs.with_suffix(".csv")
     shutil.copyfile(batch.results_path, golden)
     print(f"wrote {golden}", file=sys.stderr)
+    versions = write_json(golden.with_suffix(".versions.json"), results_versions())  # tests/test_golden.py names them on a difference
+    print(f"wrote {versions}", file=sys.stderr)
 
     if not args.no_readme:
         readme = args.readme.resolve()
