@@ -4,8 +4,8 @@
 control steps with the fraction of the run done): it sleeps until the wall clock has caught up
 with the simulated time reached. The clock starts at the first block, so the set-up before the
 loop (model, reference, log) and the first block are not counted: from then on block k ends
-k blocks' worth of simulated time after the first did. A loop slower than real time is not
-slowed further (the pacer never sleeps to make up for lost time twice).
+k blocks' worth of simulated time after the first did. A loop slower than real time never
+sleeps: it runs as fast as it can.
 """
 
 from __future__ import annotations

@@ -180,7 +180,8 @@ def test_motor_power_integrates_to_the_mechanisms_energy_change():
 def test_the_plant_owns_the_physics():
     """No library module steps MuJoCo, reads its constraint rows or copies its state,
     but `plant.py` (`DeltaPlant`, `PlantBatch`); the Gymnasium environment's render copy (an
-    `MjData` posed by `mj_forward`, never stepped) is the one other. A source scan: a new
+    `MjData` posed by `mj_forward`, never stepped) and the live viewer's (`deltasim.viewer.RunViewer`:
+    an `MjData` the plant's state is copied into, never stepped) are the others. A source scan: a new
     ``mj_step`` or ``data.efc_pos`` elsewhere fails here. (Rendering reads `plant.data`.)"""
     import ast
 
@@ -197,4 +198,4 @@ def test_the_plant_owns_the_physics():
         if names:
             found[path.relative_to(root).as_posix()] = names
     assert found.pop("plant.py") >= {"mj_step", "MjData", "rollout"}
-    assert found == {"envs/tracking.py": {"MjData", "mj_forward"}}
+    assert found == {"envs/tracking.py": {"MjData", "mj_forward"}, "viewer.py": {"MjData"}}
