@@ -118,10 +118,15 @@ class LiveAddress:
         return f"ws://{host}:{self.port}"
 
     def check_available(self) -> None:
-        """Raise `ConfigError` unless a server can listen at this address now (port free, host local).
+        """Raise `ConfigError` unless a server can listen at this address now (foxglove-sdk installed, port free, host local).
 
         Checked before a run starts (the server itself starts with the log, maybe in another
-        process), so a taken port is one line at once rather than a failed run."""
+        process), so a taken port or a missing foxglove-sdk is one line at once rather than a
+        failed run."""
+        import importlib.util
+
+        if importlib.util.find_spec("foxglove") is None:  # found, not imported: the server may start in a forked child
+            raise ConfigError("--live needs foxglove-sdk: pip install 'deltasim[live]'")
         try:
             infos = socket.getaddrinfo(self.host, self.port, type=socket.SOCK_STREAM)
         except socket.gaierror as exc:
