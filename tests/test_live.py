@@ -54,7 +54,7 @@ def log_messages(path) -> dict[str, dict[int, list[bytes]]]:
     return out
 
 
-def check_against_log(received, log_path, expect_events: bool = False):
+def check_against_log(received, log_path):
     """Every received message equals the log's; step channels whole from the first one received."""
     assert received.error is None, received.error
     advertised = {c["topic"]: c for c in received.channels.values()}
@@ -85,8 +85,6 @@ def check_against_log(received, log_path, expect_events: bool = False):
     jsonschema.validate(json.loads(got["/tf"][0][1]), frames)
     assert received.times_ns == sorted(received.times_ns)
     assert received.times_ns[-1] == max(log["/state"])  # the server's clock ends at the last step
-    if expect_events:
-        assert got.get("/events")
 
 
 @pytest.mark.parametrize("in_child", [True, False], ids=["log-child", "in-process"])

@@ -196,3 +196,20 @@ def test_cli_writes_only_the_bag_and_refuses_bad_input_in_one_line(bag, tmp_path
     assert not (tmp_path / "x.mcap").exists() and not (tmp_path / "x.bag").exists()
     assert read_run(log).complete  # the log is untouched
     assert not [p for p in os.listdir(tmp_path) if p.startswith(".")]
+
+
+def test_a_diverged_run_exports_the_steps_its_log_holds(tmp_path):
+    from deltasim.errors import DivergenceError
+    from deltasim.scenarios import compose
+
+    scenario = compose("disturbance").with_parameters(disturbance={"start_s": 0.5, "amplitude_nm": 1e12})  # throws the robot apart
+    with pytest.raises(DivergenceError):
+        simulate(RunConfig(SHORT, "iopid", scenario=scenario), log_path=tmp_path / "boom.mcap")
+    partial = tmp_path / "boom.partial.mcap"
+    run = read_run(partial)
+    assert not run.complete
+    summary = export_ros2(partial, tmp_path / "boom_ros2.mcap")
+    assert summary.counts["/joint_states"] == summary.counts["/clock"] == len(run)
+    _, messages = read_bag(tmp_path / "boom_ros2.mcap", Stores.ROS2_JAZZY)
+    last = [m for topic, _, m in messages if topic == "/joint_states"][-1]
+    np.testing.assert_array_equal(last.position, run.alpha_rad[-1])
