@@ -10,8 +10,11 @@ block of control steps, wherever the log is written (in the log's child process 
 forks one, so the loop's process pays nothing).
 
 Time: message timestamps are the log's times (simulation time in ns from 0), and the server
-advertises Foxglove's ``time`` capability and sends the simulation time after every block, so
-Foxglove's clock follows the run. ``/metadata`` and ``/scene`` are latched: a client that
+advertises Foxglove's ``time`` capability and sends the simulation time as the run goes, so
+Foxglove's clock follows the run. A run paced to real time (`LiveStream.paced`, ``--realtime``)
+arrives here a block of 100 steps at a time; each message is then sent at its own simulated time
+against the wall clock (a thread, `PACED_LAG_S` behind the loop), so Foxglove's 3D view moves at
+the /tf rate rather than in 10 jumps a second. Unpaced, a block's messages go out at once. ``/metadata`` and ``/scene`` are latched: a client that
 subscribes late is sent the last one at once. A step's messages are encoded for the server only
 while a client subscribes to their channel.
 
@@ -27,10 +30,13 @@ foxglove-sdk, https://docs.foxglove.dev/docs/sdk/
 
 from __future__ import annotations
 
+import heapq
 import ipaddress
 import socket
+import threading
+import time
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -49,6 +55,7 @@ __all__ = [
     "LiveAddress",
     "LiveRunLogWriter",
     "LiveServer",
+    "LiveStream",
 ]
 
 DEFAULT_HOST = "127.0.0.1"
@@ -62,6 +69,11 @@ MESSAGE_BACKLOG = 8192
 """Messages queued per client before the oldest is dropped: 2.6 s of a real-time run (3 per step
 plus /tf), so a client that stalls for a moment loses nothing."""
 SERVER_NAME = "deltasim"
+PACED_LAG_S = 0.05
+"""A paced stream sends each message this long after its simulated time (on the wall clock of its
+first block): a block reaches the server just after the loop finished it, up to one block ahead."""
+TIME_EVERY_NS = 10_000_000
+"""A paced stream tells clients the time at most every 10 ms of simulated time."""
 _NS_PER_S = 1_000_000_000
 
 
@@ -140,6 +152,24 @@ class LiveAddress:
                 raise ConfigError(f"--live {self.host}:{self.port}: cannot listen there: {exc.strerror or exc}") from None
 
 
+@dataclass(frozen=True)
+class LiveStream:
+    """A run's live stream: where its server listens, and whether the run is paced to real time."""
+
+    address: LiveAddress = field(default_factory=LiveAddress)
+    paced: bool = False
+    """True when the loop is paced to the wall clock (``--realtime``): each message is then sent at
+    its simulated time rather than with its block."""
+
+    @property
+    def url(self) -> str:
+        return self.address.url
+
+    def check_available(self) -> None:
+        """`LiveAddress.check_available`."""
+        self.address.check_available()
+
+
 class LiveServer:
     """A Foxglove WebSocket server for one run's channels (its own foxglove-sdk context).
 
@@ -190,15 +220,12 @@ class LiveServer:
     def add_channel(self, topic: str, schema_name: str, json_schema: Mapping[str, Any]):
         """A JSON channel with a JSON schema, advertised to every client; returns the channel."""
         schema = self._foxglove.Schema(name=schema_name, encoding="jsonschema", data=orjson.dumps(dict(json_schema)))
-        channel = self._foxglove.Channel(topic, schema=schema, message_encoding="json", context=self._context)
-        if topic in LATCHED_TOPICS:
-            self._latched.setdefault(topic, (channel, b"", -1))
-        return channel
+        return self._foxglove.Channel(topic, schema=schema, message_encoding="json", context=self._context)
 
     def log(self, channel, time_ns: int, data: bytes) -> None:
         """Send one JSON message on `channel` to its subscribers (and keep it if the topic is latched)."""
         topic = channel.topic()
-        if topic in self._latched:
+        if topic in LATCHED_TOPICS:
             self._latched[topic] = (channel, bytes(data), time_ns)
         channel.log(bytes(data), log_time=time_ns)
 
@@ -224,12 +251,66 @@ def _step_encoder(fields):
     return encode
 
 
+class _PacedSender(threading.Thread):
+    """Sends queued messages, each at its simulated time on the wall clock (plus `PACED_LAG_S`),
+    in time order, and the server's time every `TIME_EVERY_NS` of it (never backwards); a message
+    already late goes at once (a block's /tf can then follow its later steps). `close` waits until every queued message is sent (at most a block and the lag)."""
+
+    def __init__(self, server: LiveServer):
+        super().__init__(name="deltasim-live", daemon=True)
+        self.server = server
+        self._queue: list[tuple[int, int, Any, bytes]] = []  # heap of (time ns, order, channel, data)
+        self._order = 0
+        self._origin: tuple[float, int] | None = None  # (wall clock, simulated ns) of the first message
+        self._wake = threading.Condition()
+        self._closing = False
+        self.start()
+
+    def put(self, messages: list[tuple[int, Any, bytes]]) -> None:
+        if not messages:
+            return
+        with self._wake:
+            if self._origin is None:
+                self._origin = (time.monotonic() + PACED_LAG_S, min(t for t, _, _ in messages))
+            for t, channel, data in messages:
+                heapq.heappush(self._queue, (t, self._order, channel, data))
+                self._order += 1
+            self._wake.notify()
+
+    def run(self) -> None:
+        told = -TIME_EVERY_NS
+        while True:
+            with self._wake:
+                while not self._queue and not self._closing:
+                    self._wake.wait()
+                if not self._queue:
+                    return
+                t = self._queue[0][0]
+                assert self._origin is not None
+                wait_s = self._origin[0] + (t - self._origin[1]) / _NS_PER_S - time.monotonic()
+                if wait_s > 0:
+                    self._wake.wait(wait_s)  # woken early by a new block: look at the queue again
+                    continue
+                t, _, channel, data = heapq.heappop(self._queue)
+            self.server.log(channel, t, data)
+            if t - told >= TIME_EVERY_NS or (not self._queue and t > told):  # the clock only goes forward
+                self.server.broadcast_time(t)
+                told = t
+
+    def close(self) -> None:
+        with self._wake:
+            self._closing = True
+            self._wake.notify()
+        self.join()
+
+
 class LiveRunLogWriter:
     """A `deltasim.logs.RunLogWriter` whose every message also goes to a `LiveServer`.
 
     It has the writer's methods (`add_channel`, `write_message`, `write_steps`, `write_event`,
     `close`, `abandon`) and forwards each call to `writer` first, so the log is the same byte for
-    byte; then it sends the message to `server`. Closing (or abandoning) the log stops the server.
+    byte; then it sends the message to `server`, at once or, `paced`, at its simulated time
+    (`_PacedSender`). Closing (or abandoning) the log stops the server.
 
     Parameters
     ----------
@@ -239,14 +320,27 @@ class LiveRunLogWriter:
         The running server.
     metadata : dict
         The run's metadata, sent on ``/metadata`` (latched).
+    paced : bool
+        Send each message at its simulated time against the wall clock (a run paced to real time).
     """
 
-    def __init__(self, writer, server: LiveServer, metadata: Mapping[str, Any]):
+    def __init__(self, writer, server: LiveServer, metadata: Mapping[str, Any], paced: bool = False):
         self.writer, self.server = writer, server
         self._channels = {topic: server.add_channel(topic, name, schema) for topic, (name, schema) in CHANNEL_SCHEMAS.items()}
         self._steps = [(self._channels[topic], _step_encoder(fields), [f.name for f in fields]) for topic, fields in FIELDS_BY_TOPIC.items()]
         self._by_id: dict[int, Any] = {}  # writer channel id -> server channel, for channels added later
         server.log(self._channels[METADATA_TOPIC], 0, orjson.dumps(dict(metadata), option=orjson.OPT_SERIALIZE_NUMPY))
+        self._sender = _PacedSender(server) if paced else None
+
+    @classmethod
+    def open(cls, writer, stream: LiveStream, metadata: Mapping[str, Any]) -> LiveRunLogWriter:
+        """Start the server of `stream` and wrap `writer` (see the class)."""
+        server = LiveServer(stream.address)
+        try:
+            return cls(writer, server, metadata, stream.paced)
+        except BaseException:
+            server.close()
+            raise
 
     @property
     def path(self) -> str:
@@ -255,6 +349,13 @@ class LiveRunLogWriter:
     @property
     def partial_path(self) -> str:
         return self.writer.partial_path
+
+    def _send(self, messages: list[tuple[int, Any, bytes]]) -> None:
+        if self._sender is not None:
+            self._sender.put(messages)
+            return
+        for t, channel, data in messages:
+            self.server.log(channel, t, data)
 
     def add_channel(self, topic: str, schema_name: str, json_schema: Mapping[str, Any]) -> int:
         """`RunLogWriter.add_channel`, advertised live too."""
@@ -268,43 +369,53 @@ class LiveRunLogWriter:
         channel = self._by_id.get(channel_id)
         if channel is not None:
             data = payload if isinstance(payload, (bytes, bytearray)) else orjson.dumps(payload, option=orjson.OPT_SERIALIZE_NUMPY)
-            self.server.log(channel, _ns(time_s), data)
+            self._send([(_ns(time_s), channel, bytes(data))])
 
     def write_steps(self, rows: Mapping[str, np.ndarray]) -> None:
         """`RunLogWriter.write_steps`, then the block's step messages to the channels a client
-        subscribes to, and the block's last time as the server's time."""
+        subscribes to (and, unpaced, the block's last time as the server's time)."""
         self.writer.write_steps(rows)
         times = np.asarray(rows[TIME_FIELD], dtype=float).tolist()
         if not times:
             return
         stamps = [_ns(t) for t in times]
+        messages: list[tuple[int, Any, bytes]] = []
         for channel, encode, names in self._steps:
-            if not channel.has_sinks():
-                continue
-            log = channel.log
-            for t, data in zip(stamps, encode([np.asarray(rows[name], dtype=float).tolist() for name in names])):
-                log(data, log_time=t)
+            if channel.has_sinks():
+                messages += [(t, channel, data) for t, data in zip(stamps, encode([np.asarray(rows[name], dtype=float).tolist() for name in names]))]
+        if self._sender is not None:
+            self._sender.put(messages)
+            return
+        for t, channel, data in messages:
+            channel.log(data, log_time=t)
         self.server.broadcast_time(stamps[-1])
 
     def write_event(self, time_s: float, kind: str, message: str, **details: str) -> None:
         """`RunLogWriter.write_event`, and the event live on ``/events``."""
         self.writer.write_event(time_s, kind, message, **details)
-        self.server.log(self._channels[EVENTS_TOPIC], _ns(time_s), orjson.dumps({"kind": kind, "message": message, **details}))
+        self._send([(_ns(time_s), self._channels[EVENTS_TOPIC], orjson.dumps({"kind": kind, "message": message, **details}))])
 
     def flush(self) -> None:
         self.writer.flush()
 
     def close(self, complete: bool = True, reason: str = "") -> None:
-        """`RunLogWriter.close`, then stop the server."""
+        """`RunLogWriter.close`, then send what is queued and stop the server."""
         try:
             self.writer.close(complete=complete, reason=reason)
         finally:
-            self.server.close()
+            self._stop()
 
     def abandon(self) -> None:
-        """`RunLogWriter.abandon`, then stop the server."""
+        """`RunLogWriter.abandon`, then send what is queued and stop the server."""
         try:
             self.writer.abandon()
+        finally:
+            self._stop()
+
+    def _stop(self) -> None:
+        try:
+            if self._sender is not None:
+                self._sender.close()
         finally:
             self.server.close()
 

@@ -47,18 +47,18 @@ class RunLog:
     """The log of the run whose loop fills `record` and `body_poses`, in this process:
     `RunLogWriter` for the per-step channels, `SceneLogger` for ``/tf`` and ``/scene`` (none
     without a model; the reference path is ``record.reference_position_mm``, filled already).
-    With `live` (a `deltasim.live.LiveAddress`) the writer is a `deltasim.live.LiveRunLogWriter`:
+    With `live` (a `deltasim.live.LiveStream`) the writer is a `deltasim.live.LiveRunLogWriter`:
     the same log, every message also streamed to Foxglove."""
 
     def __init__(self, path: str | os.PathLike, metadata: Mapping[str, Any], record: StepRecord, body_poses: BodyPoses,
                  model=None, geometry=None, live=None):
         self.record, self.body_poses = record, body_poses
         self.writer: Any = RunLogWriter(path, metadata)
-        if live is not None:  # a `deltasim.live.LiveAddress`: every message is also streamed to Foxglove
-            from deltasim.live import LiveRunLogWriter, LiveServer
+        if live is not None:  # a `deltasim.live.LiveStream`: every message is also streamed to Foxglove
+            from deltasim.live import LiveRunLogWriter
 
             try:
-                self.writer = LiveRunLogWriter(self.writer, LiveServer(live), metadata)
+                self.writer = LiveRunLogWriter.open(self.writer, live, metadata)
             except BaseException:
                 self.writer.close(complete=False, reason="the live server could not start")
                 raise
@@ -211,7 +211,7 @@ def open_run_log(path: str | Path, metadata: Mapping[str, Any], record: StepReco
                  geometry=None, in_child: bool | None = None, live=None) -> RunLog | ForkedRunLog:
     """The log of a run at `path` (see `RunLog`), in a forked child if `in_child` (None: `can_fork()`);
     then `record` and `body_poses` must be in shared memory (``allocate(..., shared=True)``).
-    With `live` (a `deltasim.live.LiveAddress`), streamed live from where it is written (in this
+    With `live` (a `deltasim.live.LiveStream`), streamed live from where it is written (in this
     process if foxglove-sdk is loaded here already)."""
     if in_child is None:
         in_child = can_fork()

@@ -581,8 +581,8 @@ def simulate(
     log_in_child
         Write the log from a forked child process (None: where one pays, `deltasim.runlog.can_fork`).
     live
-        A `deltasim.live.LiveAddress`: stream the log's channels to Foxglove from there while they
-        are written (needs `log_path`).
+        A `deltasim.live.LiveStream`: stream the log's channels to Foxglove while they are written
+        (needs `log_path`).
 
     Raises
     ------

@@ -563,7 +563,7 @@ def live_loop(traj: str, ctrl: str, mode: str) -> tuple[float, int, int]:
     child: `mode` "off" (no live stream), "no client" or "client" (one subscribed to everything)."""
     import socket
 
-    from deltasim.live import LiveAddress
+    from deltasim.live import LiveAddress, LiveStream
     from deltasim.simulate import RunConfig, simulate
     from deltasim.trajectory import named_trajectory
 
@@ -581,7 +581,7 @@ def live_loop(traj: str, ctrl: str, mode: str) -> tuple[float, int, int]:
 
     with tempfile.TemporaryDirectory() as tmp:
         result = simulate(RunConfig(trajectory=named_trajectory(traj), controller=ctrl), log_path=Path(tmp) / "bench.mcap",
-                          log_in_child=True, progress=first_block, live=None if mode == "off" else LiveAddress("127.0.0.1", port))
+                          log_in_child=True, progress=first_block, live=None if mode == "off" else LiveStream(LiveAddress("127.0.0.1", port)))
     if client is not None:
         received = int(client.communicate(timeout=60)[0].strip() or 0)
     return result.loop_wall_time_s / result.steps, result.steps, received

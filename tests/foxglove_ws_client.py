@@ -29,6 +29,7 @@ class Received:
     channels: dict[int, dict] = field(default_factory=dict)  # channel id -> advertised channel
     messages: list[tuple[str, int, bytes]] = field(default_factory=list)  # (topic, timestamp ns, payload)
     times_ns: list[int] = field(default_factory=list)
+    arrivals_s: list[float] = field(default_factory=list)  # time.monotonic() at each message of `messages`
     subscribed: threading.Event = field(default_factory=threading.Event)
     closed: threading.Event = field(default_factory=threading.Event)
     error: BaseException | None = None
@@ -79,6 +80,7 @@ async def _client(url: str, received: Received, want_topics: int, connect_timeou
             if opcode == MESSAGE_DATA:
                 sub, t = struct.unpack_from("<IQ", message, 1)
                 received.messages.append((subscriptions[sub], t, bytes(message[13:])))
+                received.arrivals_s.append(time.monotonic())
             elif opcode == TIME:
                 received.times_ns.append(struct.unpack_from("<Q", message, 1)[0])
 

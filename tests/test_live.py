@@ -25,7 +25,7 @@ from mcap.reader import make_reader
 
 from deltasim.errors import ConfigError
 from deltasim.foxglove import foxglove_schema
-from deltasim.live import LATCHED_TOPICS, LiveAddress
+from deltasim.live import LATCHED_TOPICS, LiveAddress, LiveStream
 from deltasim.logs import read_run
 from deltasim.pacing import RealTimePacer
 from deltasim.simulate import RunConfig, simulate
@@ -87,8 +87,8 @@ def check_against_log(received, log_path):
     assert received.times_ns[-1] == max(log["/state"])  # the server's clock ends at the last step
 
 
-@pytest.mark.parametrize("in_child", [True, False], ids=["log-child", "in-process"])
-def test_live_messages_equal_the_log(tmp_path, in_child):
+@pytest.mark.parametrize("in_child, paced", [(True, False), (False, False), (False, True)], ids=["log-child", "in-process", "paced"])
+def test_live_messages_equal_the_log(tmp_path, in_child, paced):
     if in_child:  # first: foxglove-sdk, once loaded here, keeps the log in this process (`open_run_log`)
         assert "foxglove._foxglove_py" not in sys.modules
     port = free_port()
@@ -102,7 +102,7 @@ def test_live_messages_equal_the_log(tmp_path, in_child):
 
     path = tmp_path / "short.mcap"
     simulate(RunConfig(SHORT), log_path=path, progress=first_block, log_in_child=in_child,
-             live=LiveAddress("127.0.0.1", port))
+             live=LiveStream(LiveAddress("127.0.0.1", port), paced))
     assert ("foxglove._foxglove_py" in sys.modules) is not in_child  # the server ran where it was asked to
     thread.join(20)
     assert waited == [True] and received.closed.is_set()  # the server closed at the end of the run
@@ -168,6 +168,10 @@ def test_cli_run_live_realtime_streams_the_run(tmp_path):
     wall_s = float(line.split("simulated in ")[1].split(" s")[0])
     assert wall_s >= duration_s - 0.1
     assert np.isclose(received.times_ns[-1] / 1e9, duration_s, atol=1e-9)
+    # paced: each /tf message arrives at its own time (50 Hz), not with its block of 100 steps (10 Hz bursts)
+    tf_arrivals = [a for (topic, _, _), a in zip(received.messages, received.arrivals_s) if topic == "/tf"]
+    gaps_ms = np.diff(tf_arrivals) * 1e3
+    assert 10 <= np.median(gaps_ms) <= 30, np.percentile(gaps_ms, [10, 50, 90])
 
 
 def test_cli_live_errors_are_one_line(tmp_path):

@@ -65,7 +65,7 @@ def handle(args: argparse.Namespace) -> ExitCode:
     from deltasim.trajectory import resolve_trajectory
 
     route_mujoco_warnings_to_logging()
-    live = _live_address(args.live)
+    live = _live_stream(args.live, args.realtime)
     if args.view:
         from deltasim.viewer import require_display
 
@@ -122,17 +122,17 @@ class _ViewAction(argparse.Action):
         namespace.renders = True
 
 
-def _live_address(text: str | None):
-    """The `LiveAddress` of ``--live`` (None without it); a warning line when others can connect."""
+def _live_stream(text: str | None, paced: bool):
+    """The `LiveStream` of ``--live`` (None without it); a warning line when others can connect."""
     if text is None:
         return None
-    from deltasim.live import LiveAddress
+    from deltasim.live import LiveAddress, LiveStream
 
     address = LiveAddress.parse(text)
     if not address.is_loopback:
         print(f"deltasim: warning: --live {address.host}: the live server accepts connections from other machines "
               "(the Foxglove WebSocket protocol has no authentication)", file=sys.stderr)
-    return address
+    return LiveStream(address, paced)
 
 
 @contextmanager
