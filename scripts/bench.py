@@ -593,25 +593,27 @@ def live_section(traj: str, ctrl: str, repeat: int) -> None:
     if importlib.util.find_spec("foxglove") is None:  # not imported here: the log's child starts the server
         print("\n12. live streaming: skipped (pip install 'deltasim[live]')")
         return
-    before = raw_physics(0.0, 20000)
     modes = ("off", "no client", "client")
+    ratios: dict[str, list[float]] = {m: [] for m in modes}
     costs: dict[str, list[float]] = {m: [] for m in modes}
-    messages = []
+    physics_us, messages = [], []
+    steps = 0
     for _ in range(repeat):
         for mode in modes:
+            physics = raw_physics(0.0, 5000)  # just before each run: the machine's load drifts
             per_step, steps, received = live_loop(traj, ctrl, mode)
+            physics_us.append(physics * 1e6)
             costs[mode].append(per_step)
+            ratios[mode].append(per_step / physics)
             if mode == "client":
                 messages.append(received)
-    after = raw_physics(0.0, 20000)
-    physics = min(before, after)
-    print(f"\n12. live streaming to Foxglove ({traj}, {ctrl}, log in a child; loop alone, {repeat} alternated runs each; "
-          f"raw mj_step {before * 1e6:.1f} us before, {after * 1e6:.1f} us after)")
+    print(f"\n12. live streaming to Foxglove ({traj}, {ctrl}, log in a child; the loop alone, {repeat} alternated runs each, "
+          f"each against raw mj_step measured just before it: {min(physics_us):.1f}-{max(physics_us):.1f} us)")
     for mode in modes:
-        values = costs[mode]
         label = {"off": "no --live", "no client": "--live, no client", "client": "--live, 1 client, all channels"}[mode]
-        print(f"   {label:32s} {min(values) * 1e6:6.1f} us/step (range {min(values) * 1e6:.1f}-{max(values) * 1e6:.1f}) "
-              f"= {min(values) / physics:4.2f}x raw mj_step")
+        r, c = ratios[mode], costs[mode]
+        print(f"   {label:32s} {float(np.median(r)):4.2f}x raw mj_step (median; range {min(r):.2f}-{max(r):.2f}), "
+              f"{min(c) * 1e6:6.1f}-{max(c) * 1e6:.1f} us/step")
     print(f"   the client received {min(messages)}-{max(messages)} messages of a {steps}-step run (3 per step + /tf + latched)")
 
 
