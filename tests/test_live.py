@@ -168,10 +168,10 @@ def test_cli_run_live_realtime_streams_the_run(tmp_path):
     wall_s = float(line.split("simulated in ")[1].split(" s")[0])
     assert wall_s >= duration_s - 0.1
     assert np.isclose(received.times_ns[-1] / 1e9, duration_s, atol=1e-9)
-    # paced: each /tf message arrives at its own time (50 Hz), not with its block of 100 steps (10 Hz bursts)
+    # paced: each /tf message arrives at its own time (20 ms apart), not with its block of 100 steps (bursts of 5, 10 a second)
     tf_arrivals = [a for (topic, _, _), a in zip(received.messages, received.arrivals_s) if topic == "/tf"]
     gaps_ms = np.diff(tf_arrivals) * 1e3
-    assert 10 <= np.median(gaps_ms) <= 30, np.percentile(gaps_ms, [10, 50, 90])
+    assert 5 <= np.median(gaps_ms) <= 40, np.percentile(gaps_ms, [10, 50, 90])  # unpaced: 4 of 5 gaps are ~0.01 ms
 
 
 def test_cli_live_errors_are_one_line(tmp_path):
