@@ -42,7 +42,7 @@ from deltasim.metrics import flatten, read_numeric_csv
 from deltasim.names import Condition, Controller, DerivativeInput, GainsPreset, ParametersPreset
 from deltasim.outputs import OutputLock, remove_quietly, write_json, write_text
 from deltasim.plant import route_mujoco_warnings_to_logging
-from deltasim.robot import RobotFolder
+from deltasim.robot.folder import RobotFolder
 from deltasim.runfiles import RunFiles, check_replaceable, record_failure, run_settings, simulate_into
 from deltasim.scenarios import PRESETS, Scenario
 from deltasim.simulate import CONTROL_PERIOD_S, RunConfig, ctc_parameters, simulate

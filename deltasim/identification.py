@@ -999,7 +999,7 @@ def identify(
     geometry = drives[0].geometry
     recorded_dir = drives[0].robot.get("path")
     if robot_dir is not None:
-        from deltasim.robot import robot_of_run
+        from deltasim.robot.folder import robot_of_run
 
         for d in drives + vdrives:
             folder = robot_of_run({"robot": d.robot}, robot_dir, where=d.source)
@@ -1114,7 +1114,7 @@ def _true_parameters(result: IdentificationResult) -> dict[str, float]:
     """The physical parameters of the logs' robot from its MJCF's mass properties (the shipped
     delta, or the robot folder the logs name); empty if that folder cannot be read."""
     from deltasim.plant import DeltaPlant
-    from deltasim.robot import robot_folder
+    from deltasim.robot.folder import robot_folder
 
     if result.robot_dir is None and result.geometry != PAPER_GEOMETRY:
         return {}

@@ -144,7 +144,7 @@ def video_frame_steps(time_s: np.ndarray, fps: float, speed: float, duration_s: 
 def _replay_plant(run, robot_dir=None):
     """The plant the run simulated: its robot (`deltasim.robot.robot_of_run`) with its payload."""
     from deltasim.plant import DeltaPlant
-    from deltasim.robot import robot_of_run
+    from deltasim.robot.folder import robot_of_run
     from deltasim.scenarios import Scenario
 
     meta = run.metadata if isinstance(run.metadata, dict) else {}

@@ -53,7 +53,7 @@ from deltasim.plant import (
     platform_tilt_from_pose,
 )
 from deltasim.record import BodyPoses, StepRecord
-from deltasim.robot import RobotFolder, is_authors_robot, robot_folder
+from deltasim.robot.folder import RobotFolder, is_authors_robot, robot_folder
 from deltasim.runfiles import run_stem
 from deltasim.runfiles import write_failed_metrics as write_failed_metrics  # moved there; kept importable here
 from deltasim.runfiles import write_metrics as write_metrics

@@ -437,12 +437,12 @@ def test_writing_never_replaces_another_robot_unless_asked(tmp_path, cad_example
 
 
 def test_a_failed_build_leaves_nothing(tmp_path, cad_example, monkeypatch):
-    import deltasim.robot
+    import deltasim.robot.build
 
     def broken(*args, **kwargs):
         raise RuntimeError("disk on fire")
 
-    monkeypatch.setattr(deltasim.robot, "readme_text", broken)
+    monkeypatch.setattr(deltasim.robot.build, "readme_text", broken)
     with pytest.raises(RuntimeError, match="disk on fire"):
         write_robot_folder(cad_example, tmp_path / "robot")
     assert list(tmp_path.iterdir()) == []

@@ -51,7 +51,7 @@ from deltasim.errors import ConfigError, DeltaSimError, user_file
 from deltasim.executors import Executor
 from deltasim.metrics import INDEXES
 from deltasim.outputs import OutputLock, inside, partial_path, publishing, remove_quietly, safe_label, write_bytes, write_json, write_text
-from deltasim.robot import robot_folder
+from deltasim.robot.folder import robot_folder
 from deltasim.simulate import RunConfig
 
 __all__ = [

@@ -281,7 +281,7 @@ def _sha256(path: str) -> str:
 
 def _robot(where: str, campaign: dict, base: Path, robot_dir: str | Path | None, hashes: dict[str, str]):
     """The robot folder of the runs: `robot_dir`, the spec's ``robot`` (relative to the spec), or the authors' delta."""
-    from deltasim.robot import robot_folder
+    from deltasim.robot.folder import robot_folder
 
     text = campaign.get("robot")
     if text is not None and not (isinstance(text, str) and text):
@@ -298,7 +298,7 @@ def _robot(where: str, campaign: dict, base: Path, robot_dir: str | Path | None,
 
 def robot_dir_of(folder) -> str | None:
     """A robot folder as a `RunConfig.robot_dir`: None for the authors' delta."""
-    from deltasim.robot import is_authors_robot
+    from deltasim.robot.folder import is_authors_robot
 
     return None if is_authors_robot(folder) else str(folder.path)
 

@@ -67,7 +67,7 @@ def handle(args: argparse.Namespace) -> ExitCode:
     from deltasim.errors import ConfigError
     from deltasim.executors import make_executor
     from deltasim.kinematics import DeltaKinematics
-    from deltasim.robot import robot_folder
+    from deltasim.robot.folder import robot_folder
     from deltasim.trajectory import resolve_trajectory
 
     robot = robot_folder(args.robot)

@@ -168,7 +168,7 @@ def model_default(args: argparse.Namespace, robot) -> str:
     """``--model`` as given, or its default on this robot: the authors' θ on the authors' delta,
     the robot's own physical model on any other (the authors' θ belongs to their robot)."""
     from deltasim.names import ParametersPreset
-    from deltasim.robot import is_authors_robot
+    from deltasim.robot.folder import is_authors_robot
 
     if args.model is not None:
         return str(args.model)

@@ -41,7 +41,7 @@ def handle(args: argparse.Namespace) -> ExitCode:
         replay.check_video_options(args.fps, args.width, args.height, args.speed)
     run = replay.read_log(log_path)
     if args.robot is not None or args.video is not None or not (args.info or args.metrics or args.plot):
-        from deltasim.robot import robot_of_run
+        from deltasim.robot.folder import robot_of_run
 
         robot_of_run(run.metadata, args.robot, where=str(log_path))  # the log's robot, found before any work
     if not run.complete:

@@ -52,7 +52,7 @@ def handle(args: argparse.Namespace) -> ExitCode:
     from deltasim.control.plugins import ControllerSpec, parse_controller_args
     from deltasim.metrics import format_table, load_paper_results, paper_indexes
     from deltasim.plant import route_mujoco_warnings_to_logging
-    from deltasim.robot import robot_folder
+    from deltasim.robot.folder import robot_folder
     from deltasim.runfiles import RunFiles, run_settings, simulate_into
     from deltasim.simulate import RunConfig, plant_for
     from deltasim.trajectory import resolve_trajectory

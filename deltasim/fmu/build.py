@@ -86,7 +86,7 @@ def _robot(robot_dir: str | os.PathLike | None) -> tuple[Path, DeltaGeometry, di
         from deltasim.resources import model_dir
 
         return model_dir(), PAPER_GEOMETRY, None
-    from deltasim.robot import load_robot_folder
+    from deltasim.robot.folder import load_robot_folder
 
     folder = load_robot_folder(robot_dir)  # checks robot.json and every model file against it
     return Path(folder.path), folder.geometry, {"name": folder.name, "hash": folder.hash}

@@ -1,0 +1,88 @@
+"""A delta that cannot work is refused before anything is built: plausible sizes, a workspace below
+the base, a home pose inside it, within the shoulders' stops and the rods' ball cones."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from deltasim.errors import GeometryError, WorkspaceError
+from deltasim.geometry import DeltaGeometry
+from deltasim.kinematics import DeltaKinematics, arm_rotation, format_mm
+from deltasim.robot.workspace import axis_range_m, no_workspace_message
+
+LENGTH_RANGE_M = (0.001, 10.0)
+"""Dimensions outside this range are a wrong unit, not a delta."""
+
+
+MAX_LINK_MASS_KG = 1000.0
+
+
+DIMENSION_FIELDS = ("base_radius_m", "platform_radius_m", "arm_length_m", "forearm_length_m", "parallelogram_width_m")
+
+
+MASS_FIELDS = ("arm_mass_kg", "rod_mass_kg", "platform_mass_kg")
+
+
+def check_plausible(fields: dict) -> None:
+    lo, hi = LENGTH_RANGE_M
+    for name in DIMENSION_FIELDS:
+        value = fields.get(name)
+        if isinstance(value, int | float) and value > 0 and not lo <= value <= hi:
+            raise GeometryError(f"geometry: {name} = {value:g} m is outside {lo:g}-{hi:g} m: is the unit right (lengths are in metres)?")
+    for name in MASS_FIELDS:
+        value = fields.get(name)
+        if isinstance(value, int | float) and value > MAX_LINK_MASS_KG:
+            raise GeometryError(f"geometry: {name} = {value:g} kg is more than {MAX_LINK_MASS_KG:g} kg: is the unit right?")
+
+
+def validate_geometry(g: DeltaGeometry) -> None:
+    """Refuse a delta that cannot work, before anything is built.
+
+    `DeltaGeometry` itself refuses non-positive masses and lengths, a gear of zero, r ≥ R and a
+    forearm not longer than the arm; here: implausible sizes (a wrong unit), no workspace below
+    the base, and a home pose that is unreachable, above the base or at a singularity
+    (`DeltaKinematics.check`).
+
+    Raises
+    ------
+    GeometryError
+        One line with the offending value.
+    """
+    check_plausible(dataclasses.asdict(g))
+    kin = DeltaKinematics(g)
+    span = axis_range_m(g, kin)
+    if span is None:
+        raise GeometryError(no_workspace_message(g))
+    home = np.array(g.home_position_m)
+    try:
+        alpha = kin.inverse(home, check=True)
+    except WorkspaceError as exc:
+        raise GeometryError(f"home pose {format_mm(home)} cannot be the home: {exc} "
+                            f"(on the axis the robot works from z = {span[0] * 1e3:.1f} to {span[1] * 1e3:.1f} mm)") from None
+    lo, hi = g.shoulder_range_deg
+    for i, a in enumerate(np.degrees(alpha)):
+        if not lo <= a <= hi:
+            raise GeometryError(f"home pose {format_mm(home)} cannot be the home: shoulder {i + 1} is at {a:.1f} deg there, "
+                                f"outside its mechanical stops [{lo:g}, {hi:g}] deg (shoulder_range_deg)")
+    for i, angle in enumerate(ball_angles_deg(g, home, kin)):
+        if angle > g.ball_cone_deg:
+            raise GeometryError(f"home pose {format_mm(home)} cannot be the home: chain {i + 1}'s rods lean {angle:.1f} deg from the arm's "
+                                f"z axis there, outside their ball joints' {g.ball_cone_deg:g} deg cone (ball_cone_deg)")
+
+
+def ball_angles_deg(g: DeltaGeometry, position_m: np.ndarray, kinematics: DeltaKinematics | None = None) -> np.ndarray:
+    """Angle (deg) of each chain's rods from its arm's z axis at platform position p: what the
+    rod ball joints' cone (`DeltaGeometry.ball_cone_deg`) limits; shape (3,)."""
+    kin = kinematics or DeltaKinematics(g)
+    p = np.asarray(position_m, float)
+    alpha = kin.inverse(p, check=False)
+    angles = np.empty(3)
+    for i in range(3):
+        rot = arm_rotation(g, i, float(alpha[i]))
+        u = g.radial_unit(i)
+        rod = rot.T @ (p + g.platform_radius_m * u - (g.base_radius_m * u + g.arm_length_m * rot[:, 0]))
+        angles[i] = math.degrees(math.acos(max(-1.0, min(1.0, rod[2] / float(np.linalg.norm(rod))))))
+    return angles
