@@ -43,9 +43,10 @@ from deltasim.names import Condition, Controller, DerivativeInput, GainsPreset, 
 from deltasim.outputs import OutputLock, remove_quietly, write_json, write_text
 from deltasim.plant import route_mujoco_warnings_to_logging
 from deltasim.robot.folder import RobotFolder
-from deltasim.runfiles import RunFiles, check_replaceable, record_failure, run_settings, simulate_into
+from deltasim.runconfig import CONTROL_PERIOD_S, RunConfig
+from deltasim.runfiles import RunFiles, check_replaceable, record_failure
 from deltasim.scenarios import PRESETS, Scenario
-from deltasim.simulate import CONTROL_PERIOD_S, RunConfig, ctc_parameters, simulate
+from deltasim.simulate import simulate_into
 from deltasim.trajectory import TrajectorySpec
 
 __all__ = [
@@ -66,6 +67,11 @@ __all__ = [
 RESULTS_COLUMNS = ("condition", "trajectory", "controller", "index", "signal", "value")
 RESULTS_FILE = "results.csv"
 MANIFEST_FILE = "batch.json"
+REPORT_FILE = "report.md"
+"""The report (`deltasim.report`): the paper's tables and figures beside this batch's."""
+FIGURES_DIR = "figures"
+FIGURE_KINDS = ("tracking", "spatial_error", "joint_error", "torque")
+"""The report's figures, ``figures/<condition>_<kind>.png``."""
 
 
 class RunStatus(enum.StrEnum):
@@ -209,7 +215,7 @@ def batch_configs(
         for controller in controllers
     ]
     if any(c.controller_spec.is_builtin for c in configs):
-        ctc_parameters(next(c for c in configs if c.controller_spec.is_builtin))  # refuses the authors' θ on another robot
+        next(c for c in configs if c.controller_spec.is_builtin).ctc_parameters()  # refuses the authors' θ on another robot
     return sorted(configs, key=lambda c: _sort_key(c.scenario.condition, c.trajectory.name, c.controller_spec.label))
 
 
@@ -228,7 +234,7 @@ def run_job(job: RunJob) -> RunOutcome:
         with files.lock():
             written = True
             try:
-                result = simulate_into(files, config, simulate=simulate, log_in_child=job.log_in_child)
+                result = simulate_into(files, config, log_in_child=job.log_in_child)
             except Exception as exc:
                 if not isinstance(exc, DeltaSimError):  # a bug: simulate_into kept nothing for it
                     record_failure(files, config, RunStatus.FAILED.value, f"{type(exc).__name__}: {exc}")
@@ -285,21 +291,19 @@ def run_batch(
     with OutputLock(out, BATCH_LOCK, "a batch"):
         # Every run's files must be replaceable before any run starts (one line, nothing written).
         for config in configs:
-            check_replaceable(RunFiles(out, config.run_name), run_settings(config))
+            check_replaceable(RunFiles(out, config.run_name), config.settings())
         _start_batch(out, configs, executor, settings or {})
         return _run_batch(out, configs, executor, progress, settings or {})
 
 
 BATCH_LOCK = "batch"
 """``batch.lock``: held while a batch runs or its report is written."""
-BATCH_OUTPUTS = (RESULTS_FILE, "report.md")
+BATCH_OUTPUTS = (RESULTS_FILE, REPORT_FILE)
 """The batch-level files, removed when a new batch starts (they would describe another batch)."""
 
 
 def _start_batch(out: Path, configs, executor, settings: dict) -> None:
     """Mark the folder as holding a running batch and remove an earlier batch's results, report and figures."""
-    from deltasim.report import FIGURE_KINDS, FIGURES_DIR
-
     _write_manifest(out / MANIFEST_FILE, configs, [], 0.0, executor, settings, status="running")
     for name in BATCH_OUTPUTS:
         remove_quietly(out / name)

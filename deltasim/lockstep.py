@@ -26,18 +26,9 @@ from deltasim.errors import ConfigError, DeltaSimError, DivergenceError
 from deltasim.geometry import DeltaGeometry
 from deltasim.metrics import performance_indexes_from_sums, square_sums
 from deltasim.names import Controller, VelocitySource
-from deltasim.plant import PlantBatch, platform_largest_tilt_deg, platform_position_from_pose
-from deltasim.simulate import (
-    BLOCK_STEPS,
-    LOOP_CLOSURE_LIMIT_M,
-    TORQUE_LIMIT_NM,
-    RunConfig,
-    RunResult,
-    ctc_parameters,
-    first_failure,
-    plant_variant,
-    simulate,
-)
+from deltasim.plant import PlantBatch, plant_variant, platform_largest_tilt_deg, platform_position_from_pose
+from deltasim.runconfig import RunConfig
+from deltasim.simulate import BLOCK_STEPS, LOOP_CLOSURE_LIMIT_M, TORQUE_LIMIT_NM, RunResult, first_failure, simulate
 from deltasim.trajectory import joint_reference
 
 __all__ = ["RunSummary", "run_single", "run_summaries", "summarize"]
@@ -145,7 +136,7 @@ class _Lockstep:
     # -- set-up ----------------------------------------------------------------------------------
     def _setup_controller(self, first: RunConfig) -> None:
         gains = load_gains(first.controller, first.gains_source)
-        parameters = ctc_parameters(first, self._base)
+        parameters = first.ctc_parameters(self._base)
         options = {"derivative_input": first.fopid_derivative} if first.controller == Controller.FOPID else {}
         self.outer_loop = make_controller(first.controller, gains, dt_s=self.dt, n_joints=3 * self.b, **options)
         model = parameters.dynamic_model(self.geometry)

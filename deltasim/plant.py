@@ -13,9 +13,11 @@ Angel & Viola (2018), Section 2.5 (the co-simulation plant this replaces), Secti
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
@@ -30,6 +32,9 @@ from deltasim.errors import ConfigError
 from deltasim.geometry import PAPER_GEOMETRY, DeltaGeometry, world_to_base
 from deltasim.kinematics import DeltaKinematics, closed_chain_qpos, home_position_m
 from deltasim.resources import model_dir as shipped_model_dir
+
+if TYPE_CHECKING:
+    from deltasim.scenarios import Scenario
 
 PAYLOAD_RADIUS_M = 0.06
 """Radius of the payload cylinder hung under the platform (its shape only sets its inertia)."""
@@ -439,6 +444,22 @@ class PlantVariant:
     payload_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     shoulder_viscous_nms: float = 0.0
     shoulder_coulomb_nm: float = 0.0
+
+
+def plant_variant(scenario: Scenario) -> PlantVariant:
+    """How a scenario changes the robot's plant: its payload and shoulder friction."""
+    payload, friction = scenario.payload, scenario.friction
+    offset = tuple(v * 1e-3 for v in payload.com_offset_mm) if payload is not None else (0.0, 0.0, 0.0)
+    return PlantVariant(
+        payload_kg=scenario.plant_payload_kg, payload_offset_m=offset,  # type: ignore[arg-type]
+        shoulder_viscous_nms=friction.viscous_nms if friction is not None else 0.0,
+        shoulder_coulomb_nm=friction.coulomb_nm if friction is not None else 0.0,
+    )
+
+
+def plant_for(scenario: Scenario, geometry: DeltaGeometry = PAPER_GEOMETRY, model_dir: str | Path | None = None) -> DeltaPlant:
+    """The plant a scenario runs on: the robot with the scenario's payload and shoulder friction."""
+    return DeltaPlant(geometry, model_dir=model_dir, **dataclasses.asdict(plant_variant(scenario)))
 
 
 class PlantBatch:

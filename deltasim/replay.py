@@ -30,7 +30,6 @@ from pathlib import Path
 
 import numpy as np
 
-from deltasim.config import read_json_file
 from deltasim.errors import ConfigError, LogError
 from deltasim.outputs import publishing
 
@@ -405,9 +404,10 @@ def replayed_indexes(run) -> dict[str, dict[str, float]]:
 
 
 def metrics_file_for(log_path: str | Path) -> Path:
-    """``<log stem>.metrics.json`` beside the log: where `deltasim run` wrote its indexes."""
-    log_path = Path(log_path)
-    return log_path.with_name(log_path.stem + ".metrics.json")
+    """The metrics file beside a run's log (complete or partial: `deltasim.runfiles.RunFiles`)."""
+    from deltasim.runfiles import RunFiles
+
+    return RunFiles.of_log(log_path).metrics_of(log_path)
 
 
 def read_recorded_indexes(path: str | Path) -> dict | None:
@@ -418,10 +418,11 @@ def read_recorded_indexes(path: str | Path) -> dict | None:
     ConfigError
         If the file exists but is not a metrics file.
     """
-    path = Path(path)
-    if not path.exists():
+    from deltasim.runfiles import read_metrics_file
+
+    document = read_metrics_file(path)
+    if document is None:
         return None
-    document = read_json_file(path, "metrics file", ConfigError)
-    if not isinstance(document, dict) or not isinstance(document.get("indexes"), dict):
+    if not isinstance(document.get("indexes"), dict):
         raise ConfigError(f"{path}: not a metrics file (no 'indexes' object)")
     return document["indexes"]

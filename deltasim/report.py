@@ -27,7 +27,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from deltasim.batch import BATCH_LOCK, RESULTS_FILE, mark_reported, read_manifest, read_results_csv
+from deltasim.batch import BATCH_LOCK, FIGURE_KINDS, FIGURES_DIR, REPORT_FILE, RESULTS_FILE, mark_reported, read_manifest, read_results_csv
 from deltasim.errors import ConfigError, user_file
 from deltasim.executors import Executor, SerialExecutor
 from deltasim.metrics import INDEX_UNITS, INDEXES, load_paper_results
@@ -49,8 +49,6 @@ __all__ = [
     "write_report",
 ]
 
-REPORT_FILE = "report.md"
-FIGURES_DIR = "figures"
 
 TABLE_NUMBERS = {Condition.NOMINAL.value: 5, Condition.DISTURBANCE.value: 6, Condition.PAYLOAD.value: 7, Condition.NOISE.value: 8}
 CONDITION_TITLES = {
@@ -59,7 +57,6 @@ CONDITION_TITLES = {
     Condition.PAYLOAD.value: "critical payload at the mobile platform",
     Condition.NOISE.value: "random noise in the feedback loop",
 }
-FIGURE_KINDS = ("tracking", "spatial_error", "joint_error", "torque")
 FIGURE_TITLES = {"tracking": "tracking", "spatial_error": "spatial error", "joint_error": "joint error", "torque": "applied torque"}
 _PAPER_FIGURES = {
     (Condition.NOMINAL.value, "tracking"): 10, (Condition.NOMINAL.value, "spatial_error"): 11,

@@ -21,48 +21,55 @@ Angel & Viola (2018), eq. (23)-(28), (35), Section 5.
 
 from __future__ import annotations
 
-import dataclasses
 import math
-import platform as _platform
 import time
-from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import mujoco
 import numpy as np
 
-from deltasim import __version__
 from deltasim.control.ctc import ComputedTorque
-from deltasim.control.gains import load_gains, make_controller
+from deltasim.control.gains import make_controller
 from deltasim.control.interface import PlannedController, Reference, Sensors
-from deltasim.control.plugins import ControllerSpec, load_controller, parse_controller_args
-from deltasim.dynamics import ParameterSet, load_parameters
-from deltasim.errors import ConfigError, ControllerError, DivergenceError
+from deltasim.control.plugins import load_controller, parse_controller_args
+from deltasim.errors import ConfigError, ControllerError, DeltaSimError, DivergenceError
 from deltasim.foxglove import TF_RATE_HZ
-from deltasim.geometry import PAPER_GEOMETRY, DeltaGeometry
 from deltasim.metrics import performance_indexes
-from deltasim.names import Controller, DerivativeInput, GainsPreset, ParametersPreset, VelocitySource
+from deltasim.names import Controller, VelocitySource
 from deltasim.plant import (
     DeltaPlant,
-    PlantVariant,
     loop_closure_from_violation,
     loop_force_from_efc,
+    plant_for,
     platform_position_from_pose,
     platform_tilt_from_pose,
 )
 from deltasim.record import BodyPoses, StepRecord
-from deltasim.robot.folder import RobotFolder, is_authors_robot, robot_folder
-from deltasim.runfiles import run_stem
-from deltasim.runfiles import write_failed_metrics as write_failed_metrics  # moved there; kept importable here
-from deltasim.runfiles import write_metrics as write_metrics
+from deltasim.runconfig import CONTROL_PERIOD_S, RunConfig
+from deltasim.runfiles import RunFiles, record_failure, record_success
+from deltasim.runfiles import write_metrics as write_metrics_document
 from deltasim.runlog import ForkedRunLog, RunLog, can_fork, open_run_log
 from deltasim.scenarios import Scenario
-from deltasim.trajectory import JointReference, TrajectorySpec, joint_reference
+from deltasim.trajectory import JointReference, joint_reference
 
-CONTROL_PERIOD_S = 0.001
-"""1 kHz, the paper's control rate."""
+__all__ = [
+    "BLOCK_STEPS",
+    "CONTROL_PERIOD_S",
+    "LOOP_CLOSURE_LIMIT_M",
+    "TORQUE_LIMIT_NM",
+    "ClosedLoop",
+    "RunConfig",
+    "RunResult",
+    "build_controller",
+    "first_failure",
+    "plant_for",
+    "simulate",
+    "simulate_into",
+    "write_metrics",
+]
+
 BLOCK_STEPS = 100
 """Steps converted, checked and logged together (0.1 s: a divergence is caught within it and the
 log is cut at the first bad sample)."""
@@ -74,58 +81,6 @@ TORQUE_LIMIT_NM = 500.0
 
 _SCREEN_TORQUE_NM2 = (0.5 * TORQUE_LIMIT_NM) ** 2
 _SCREEN_CLOSURE_M2 = (0.5 * LOOP_CLOSURE_LIMIT_M) ** 2  # the sum over loops bounds each loop's square
-
-
-@dataclass(frozen=True)
-class RunConfig:
-    """Everything that defines one closed-loop run (all of it goes into the log's metadata)."""
-
-    trajectory: TrajectorySpec
-    controller: str = Controller.FOPID.value
-    """A built-in controller (``fopid``, ``iopid``: computed torque with that outer loop) or a
-    plug-in spec ``FILE.py:NAME`` / ``package.module:NAME`` (`deltasim.control.plugins`)."""
-    gains_source: str = GainsPreset.PAPER.value
-    parameters_source: str = ParametersPreset.AUTHORS.value
-    scenario: Scenario = field(default_factory=Scenario)
-    seed: int = 0
-    fopid_derivative: str = DerivativeInput.RATE.value
-    """Signal of the FOPID's D^μ term: ``error`` (eq. 35: D^μ of q̃) or ``rate`` (D^(μ−1) of q̃̇)."""
-    dt_s: float = CONTROL_PERIOD_S
-    geometry: DeltaGeometry = PAPER_GEOMETRY
-    controller_args: str = "{}"
-    """A plug-in controller's keyword arguments, as a JSON object (text, so the config stays hashable)."""
-    robot_dir: str | None = None
-    """The robot folder (`deltasim.robot`) the run is on; None for the authors' delta. `geometry`
-    must be its geometry: build both with `RunConfig.on_robot`."""
-
-    @classmethod
-    def on_robot(cls, robot: RobotFolder | str | Path | None, **fields: Any) -> RunConfig:
-        """A run on a robot folder (None: the authors' delta), its geometry taken from the folder."""
-        folder = robot if isinstance(robot, RobotFolder) else robot_folder(robot)
-        shipped = robot is None or is_authors_robot(folder)
-        return cls(geometry=folder.geometry, robot_dir=None if shipped else str(folder.path), **fields)
-
-    @property
-    def robot(self) -> RobotFolder:
-        """The robot folder of the run (checked against its recorded hash)."""
-        return robot_folder(self.robot_dir)
-
-    @property
-    def controller_spec(self) -> ControllerSpec:
-        return ControllerSpec(self.controller)
-
-    @property
-    def run_name(self) -> str:
-        """The log and metrics file stem: `deltasim.runfiles.run_stem` of every setting in the name
-        (``T1_fopid``, ``T1_fopid_payload``, ``T1_fopid_noise_seed3``, ``T1_fopid_gains-tuned``)."""
-        builtin = self.controller_spec.is_builtin  # gains and CTC parameters are the built-ins' only
-        # On another robot its own physical model is the default, as the authors' θ is on theirs.
-        default_parameters = ParametersPreset.ROBOT.value if self.robot_dir else ParametersPreset.AUTHORS.value
-        parameters = self.parameters_source if builtin and self.parameters_source != default_parameters else ParametersPreset.AUTHORS.value
-        return run_stem(self.trajectory.name, self.controller_spec.label, self.scenario.condition,
-                        self.gains_source if builtin else GainsPreset.PAPER.value, parameters,
-                        seed=self.seed if self.scenario.draws_random_numbers else None,
-                        robot=self.robot.name if self.robot_dir else None)
 
 
 @dataclass(frozen=True, eq=False)
@@ -150,31 +105,21 @@ class RunResult:
     stops: dict[str, float] = field(default_factory=dict)
     """Joints that reached a mechanical stop: name -> time (s) it first did."""
 
+    def results(self) -> dict:
+        """What a metrics file records of the run's outcome (`deltasim.runfiles.write_metrics`)."""
+        return {
+            "complete": self.complete,
+            "indexes": self.indexes,
+            "max_loop_closure_error_mm": float(np.max(self.series["loop_closure_error_mm"])),
+            "max_platform_tilt_deg": float(np.max(self.series["platform_tilt_deg"])),
+            "mechanical_stops": self.stops,
+        }
 
-def run_metadata(config: RunConfig, controller: dict) -> dict:
-    """The log's /metadata: geometry, trajectory, controller, gains, parameters, scenario, seed, versions.
 
-    `controller` is what `build_controller` says identifies the controller (gains and CTC
-    parameters for the built-ins; spec, arguments and source hash for a plug-in).
-    """
-    robot = config.robot
-    return {
-        "run": config.run_name,
-        "robot": {"name": robot.name, "hash": robot.hash, "path": config.robot_dir},
-        "trajectory": config.trajectory.to_dict(),
-        "controller": config.controller_spec.label,
-        **controller,
-        "scenario": config.scenario.to_dict(),
-        "seed": config.seed,
-        "control_period_s": config.dt_s,
-        "geometry": config.geometry.to_dict(),
-        "versions": {
-            "deltasim": __version__,
-            "mujoco": mujoco.__version__,
-            "numpy": np.__version__,
-            "python": _platform.python_version(),
-        },
-    }
+def write_metrics(result: RunResult, path: str | Path, settings: Mapping[str, Any] | None = None) -> Path:
+    """`<run>.metrics.json` of a run: its identity, its settings (`RunConfig.settings` if None) and its results."""
+    config = result.config
+    return write_metrics_document(path, config, config.settings() if settings is None else settings, result.results())
 
 
 class _Sensors:
@@ -472,12 +417,12 @@ def build_controller(config: RunConfig, plant: DeltaPlant, reference: JointRefer
     """
     spec = config.controller_spec
     if controller is None and spec.is_builtin:
-        gains, parameters = _builtin_gains_and_parameters(config, plant)
+        gains, parameters = config.builtin_gains_and_parameters(plant)
         options = {"derivative_input": config.fopid_derivative} if config.controller == Controller.FOPID else {}
         ctc = ComputedTorque(make_controller(config.controller, gains, dt_s=config.dt_s, **options), parameters, plant.geometry)
         ctc.prepare(reference)
         ctc.reset()
-        return ctc, _builtin_identity(config, gains, parameters)
+        return ctc, config.builtin_identity(gains, parameters)
     if controller is None:
         loaded = load_controller(spec, config.dt_s, parse_controller_args(config.controller_args))
         controller, identity = loaded.controller, loaded.metadata
@@ -491,64 +436,6 @@ def build_controller(config: RunConfig, plant: DeltaPlant, reference: JointRefer
     wrapped = _PlainController(controller, spec.label, reference)
     wrapped.reset_at(plant.alpha_view, plant.alpha_dot_view)
     return wrapped, {"controller_spec": identity}
-
-
-def ctc_parameters(config: RunConfig, plant: DeltaPlant | None = None) -> ParameterSet:
-    """The computed-torque model's parameters of a run, before any model mismatch (`plant`: the
-    run's plant, built from `config` if None and the ``robot`` preset needs it).
-
-    ``robot``: the plant's own physical parameters; ``authors``: the authors' θ, which belongs to
-    the authors' robot only (a ConfigError on any other); else an identified parameter file.
-    """
-    if config.parameters_source == ParametersPreset.ROBOT:
-        return (plant or plant_for(config.scenario, config.geometry, config.robot_dir)).physical_parameters()
-    if config.parameters_source == ParametersPreset.AUTHORS and not is_authors_robot(config.robot):
-        raise ConfigError(f"the authors' θ was identified on the authors' delta, not on robot {config.robot.name!r} "
-                          f"({config.robot.path}); use --model robot (its own physical model) or an identified parameter file")
-    return load_parameters(config.parameters_source)
-
-
-def _builtin_gains_and_parameters(config: RunConfig, plant: DeltaPlant | None = None):
-    """A built-in controller's gains and CTC parameters (with the scenario's model mismatch)."""
-    gains = load_gains(config.controller, config.gains_source)
-    parameters = ctc_parameters(config, plant)
-    if (mismatch := config.scenario.mismatch) is not None:
-        parameters = parameters.scaled(mismatch.inertia_scale, mismatch.gravity_scale)
-    return gains, parameters
-
-
-def _builtin_identity(config: RunConfig, gains, parameters) -> dict:
-    return {"gains_source": config.gains_source, "gains": dataclasses.asdict(gains),
-            "fopid_derivative": config.fopid_derivative, "parameters": parameters.to_dict()}
-
-
-def controller_identity(config: RunConfig, plant: DeltaPlant | None = None) -> dict:
-    """What `run_metadata` records to identify the controller of `config`, without building it.
-
-    Loads the gains and CTC parameters of a built-in (the ``robot`` preset's from `plant`, built
-    if None), or the plug-in's module (its spec, arguments and source hash), so a bad source is
-    reported here, before a run starts.
-    """
-    if config.controller_spec.is_builtin:
-        return _builtin_identity(config, *_builtin_gains_and_parameters(config, plant))
-    loaded = load_controller(config.controller_spec, config.dt_s, parse_controller_args(config.controller_args))
-    return {"controller_spec": loaded.metadata}
-
-
-def plant_variant(scenario: Scenario) -> PlantVariant:
-    """How a scenario changes the robot's plant: its payload and shoulder friction."""
-    payload, friction = scenario.payload, scenario.friction
-    offset = tuple(v * 1e-3 for v in payload.com_offset_mm) if payload is not None else (0.0, 0.0, 0.0)
-    return PlantVariant(
-        payload_kg=scenario.plant_payload_kg, payload_offset_m=offset,  # type: ignore[arg-type]
-        shoulder_viscous_nms=friction.viscous_nms if friction is not None else 0.0,
-        shoulder_coulomb_nm=friction.coulomb_nm if friction is not None else 0.0,
-    )
-
-
-def plant_for(scenario: Scenario, geometry: DeltaGeometry = PAPER_GEOMETRY, model_dir: str | Path | None = None) -> DeltaPlant:
-    """The plant a scenario runs on: the robot with the scenario's payload and shoulder friction."""
-    return DeltaPlant(geometry, model_dir=model_dir, **asdict(plant_variant(scenario)))
 
 
 @np.errstate(over="ignore", invalid="ignore")  # a diverging run's inf/NaN are caught by the block checks
@@ -594,7 +481,7 @@ def simulate(
     n = len(reference)
     plant.reset(reference.position_m[0])
     running, identity = build_controller(config, plant, reference, controller)
-    loop = ClosedLoop(config, plant, reference, log_path, run_metadata(config, identity) if log_path is not None else None, progress,
+    loop = ClosedLoop(config, plant, reference, log_path, config.metadata(identity) if log_path is not None else None, progress,
                       log_in_child)
     record, writer, recorder = loop.record, loop.log, loop.recorder
     sense, control, act, record_step = loop.sensors.sense, running.torque_at, loop.actuators.act, recorder.record_step
@@ -624,6 +511,38 @@ def simulate(
     loop_wall_s = time.perf_counter() - loop_started
     return RunResult(config, loop.indexes(), True, "", n, time.perf_counter() - started, loop_wall_s,
                      Path(log_path) if log_path else None, None, record, recorder.body_poses, dict(recorder.stops))
+
+
+def simulate_into(files: RunFiles, config: RunConfig, settings: Mapping[str, Any] | None = None,
+                  runner: Callable[..., RunResult] | None = None, **options: Any) -> RunResult:
+    """Simulate `config` into `files` by the rules of `deltasim.runfiles`; the caller holds ``files.lock()``.
+
+    Checks that the run may replace what is there (`deltasim.runfiles.check_replaceable`),
+    simulates with the log at ``files.log`` (written as ``files.partial_log`` until complete),
+    then publishes the metrics file (`record_success`). A run that diverges, is interrupted or
+    fails on the way gets its partial metrics file (`record_failure`) and the exception goes on;
+    a divergence's message then names the partial log. `options` go to `runner` (`simulate` if
+    None); `settings` are ``config.settings()`` if None.
+    """
+    from deltasim.runfiles import check_replaceable
+
+    simulate_run = simulate if runner is None else runner
+    settings = config.settings(options.get("plant")) if settings is None else settings
+    check_replaceable(files, settings)
+    try:
+        result = simulate_run(config, log_path=files.log, **options)
+    except DivergenceError as exc:  # a ControllerError too: the type is kept, the message names the partial log
+        record_failure(files, config, "diverged", str(exc), settings)
+        exc.args = (f"{exc}; partial log {files.partial_log}", *exc.args[1:])
+        raise
+    except KeyboardInterrupt:
+        record_failure(files, config, "interrupted", "interrupted (Ctrl-C or SIGINT)", settings)
+        raise
+    except DeltaSimError as exc:  # e.g. the disk filled up while the log was written
+        record_failure(files, config, "failed", f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}", settings)
+        raise
+    record_success(files, config, settings, result.results())
+    return result
 
 
 def first_failure(t_s, alpha, torque, closure_mm, physics_reset: bool):

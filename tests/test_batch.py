@@ -5,7 +5,6 @@ import json
 
 import pytest
 
-from deltasim import batch
 from deltasim.batch import (
     RESULTS_COLUMNS,
     RunStatus,
@@ -110,14 +109,16 @@ def test_a_diverging_run_is_reported_and_the_rest_complete(tmp_path):
 
 
 def test_a_crashing_run_is_reported_and_the_rest_complete(tmp_path, monkeypatch):
-    real = batch.simulate
+    import deltasim.simulate
+
+    real = deltasim.simulate.simulate  # what the batch's simulate_into runs
 
     def flaky(config, log_path=None, **kw):
         if config.controller == "fopid":
             raise RuntimeError("simulated worker crash")
         return real(config, log_path=log_path, **kw)
 
-    monkeypatch.setattr(batch, "simulate", flaky)
+    monkeypatch.setattr(deltasim.simulate, "simulate", flaky)
     result = run_batch(batch_configs([SHORT], scenarios=[compose("nominal")]), tmp_path, executor=SerialExecutor())
     by_name = {o.run_name: o for o in result.outcomes}
     assert by_name["short_fopid"].status is RunStatus.FAILED

@@ -22,9 +22,9 @@ from deltasim.outputs import (
     write_json,
     write_text,
 )
-from deltasim.runfiles import RunFiles, check_replaceable, run_settings, run_stem, settings_from_metadata
+from deltasim.runconfig import RunConfig, run_stem, settings_from_metadata
+from deltasim.runfiles import RunFiles, check_replaceable
 from deltasim.scenarios import compose
-from deltasim.simulate import RunConfig
 from deltasim.trajectory import TrajectorySpec, trajectory_from_dict
 
 SHORT = TrajectorySpec(name="short", waypoints_m=((0, 0, 0.36), (0, 0, 0.40)))
@@ -153,28 +153,26 @@ def test_a_name_that_would_escape_is_refused_even_from_python():
 
 # -- the replacement rule ----------------------------------------------------------------------------
 def test_settings_hold_only_what_changes_the_result():
-    nominal = run_settings(RunConfig(SHORT, "iopid", seed=5, scenario=compose("nominal").with_parameters(payload={"mass_kg": 3.0})))
+    nominal = RunConfig(SHORT, "iopid", seed=5, scenario=compose("nominal").with_parameters(payload={"mass_kg": 3.0})).settings()
     assert nominal["scenario"] == {"condition": "nominal", "velocity_source": "sensor"}  # no effect, no parameter
     assert nominal["seed"] is None and "fopid_derivative" not in nominal and "versions" not in nominal
-    payload = run_settings(RunConfig(SHORT, scenario=compose("payload").with_parameters(payload={"mass_kg": 3.0})))
+    payload = RunConfig(SHORT, scenario=compose("payload").with_parameters(payload={"mass_kg": 3.0})).settings()
     assert payload["scenario"]["payload"]["mass_kg"] == 3.0 and payload["fopid_derivative"] == "rate"
     # the log's metadata gives the same settings (that is how an older metrics file is checked)
-    from deltasim.simulate import controller_identity, run_metadata
-
     config = RunConfig(SHORT, scenario=compose("noise"), seed=2)
-    metadata = json.loads(json.dumps(run_metadata(config, controller_identity(config))))
-    assert settings_from_metadata(metadata) == run_settings(config) and run_settings(config)["seed"] == 2
+    metadata = json.loads(json.dumps(config.metadata(config.controller_identity())))
+    assert settings_from_metadata(metadata) == config.settings() and config.settings()["seed"] == 2
 
 
 def test_a_complete_run_is_replaced_only_by_the_same_settings(tmp_path):
     files = RunFiles(tmp_path, "short_fopid_payload")
-    settings = run_settings(RunConfig(SHORT, scenario=compose("payload")))
+    settings = RunConfig(SHORT, scenario=compose("payload")).settings()
     check_replaceable(files, settings)  # nothing there yet
     files.log.write_bytes(b"")
     write_json(files.metrics, {"complete": True, "settings": settings})
     check_replaceable(files, settings)
     check_replaceable(files, {**settings, "gains_source": "elsewhere/paper.json"})  # where the gains came from: not compared
-    other = run_settings(RunConfig(SHORT, scenario=compose("payload").with_parameters(payload={"mass_kg": 5.0})))
+    other = RunConfig(SHORT, scenario=compose("payload").with_parameters(payload={"mass_kg": 5.0})).settings()
     with pytest.raises(OutputError, match=r"scenario\.payload\.mass_kg: 10\.0 there, 5\.0 now.*use another --out"):
         check_replaceable(files, other)
 

@@ -52,7 +52,7 @@ from deltasim.executors import Executor
 from deltasim.metrics import INDEXES
 from deltasim.outputs import OutputLock, inside, partial_path, publishing, remove_quietly, safe_label, write_bytes, write_json, write_text
 from deltasim.robot.folder import robot_folder
-from deltasim.simulate import RunConfig
+from deltasim.runconfig import RunConfig
 
 __all__ = [
     "INDEX_COLUMNS",

@@ -26,7 +26,7 @@ import math
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -34,10 +34,7 @@ from deltasim.effects import EFFECTS
 from deltasim.errors import ConfigError
 from deltasim.scenarios import Scenario
 
-if TYPE_CHECKING:
-    from deltasim.campaign.spec import CampaignSpec
-
-__all__ = ["DISTRIBUTIONS", "Distribution", "Sample", "draw_samples", "parse_distribution", "sample_scenario", "sample_seed_sequence"]
+__all__ = ["DISTRIBUTIONS", "Distribution", "Parameter", "Sample", "SamplePlan", "draw_samples", "parse_distribution", "sample_scenario", "sample_seed_sequence"]
 
 DISTRIBUTIONS: dict[str, str] = {
     "uniform": "[low, high]",
@@ -222,7 +219,44 @@ def sample_scenario(base: Scenario, values: dict[str, Any], name: str | None = N
     return dataclasses.replace(base, **changes)
 
 
-def draw_samples(spec: CampaignSpec, indexes: Sequence[int] | None = None) -> list[Sample]:
+@dataclass(frozen=True)
+class Parameter:
+    """An effect parameter a spec sets: fixed (`value`) or drawn per sample (`distribution`)."""
+
+    key: str
+    """``effect.parameter``, e.g. ``payload.mass_kg`` (also its table column)."""
+    distribution: Distribution | None = None
+    value: Any = None
+
+    @property
+    def effect(self) -> str:
+        return self.key.partition(".")[0]
+
+    @property
+    def name(self) -> str:
+        return self.key.partition(".")[2]
+
+
+class SamplePlan(Protocol):
+    """What `draw_samples` reads of a campaign (`deltasim.campaign.spec.CampaignSpec`)."""
+
+    @property
+    def name(self) -> str: ...
+    @property
+    def samples(self) -> int: ...
+    @property
+    def seed(self) -> int: ...
+    @property
+    def scenario(self) -> Scenario: ...
+    @property
+    def varied(self) -> tuple[Parameter, ...]: ...
+    @property
+    def where(self) -> str: ...
+    @property
+    def fixed_values(self) -> dict[str, Any]: ...
+
+
+def draw_samples(spec: SamplePlan, indexes: Sequence[int] | None = None) -> list[Sample]:
     """The samples of `spec` (all, or those of `indexes`): seeds, values, scenarios.
 
     Raises

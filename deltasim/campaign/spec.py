@@ -44,7 +44,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from deltasim.campaign.sampling import Distribution, parse_distribution, sample_scenario
+from deltasim.campaign.sampling import Distribution, Parameter, parse_distribution, sample_scenario
 from deltasim.config import read_capped
 from deltasim.effects import EFFECTS
 from deltasim.errors import ConfigError, DeltaSimError
@@ -68,24 +68,6 @@ measurement: 17.0 us per run-step at B = 64 against 14.2 at 256)."""
 MAX_CHUNK_SIZE = 4096
 MAX_SAMPLES = 10_000_000
 MAX_SPEC_BYTES = 1_000_000
-
-
-@dataclass(frozen=True)
-class Parameter:
-    """An effect parameter a spec sets: fixed (`value`) or drawn per sample (`distribution`)."""
-
-    key: str
-    """``effect.parameter``, e.g. ``payload.mass_kg`` (also its table column)."""
-    distribution: Distribution | None = None
-    value: Any = None
-
-    @property
-    def effect(self) -> str:
-        return self.key.partition(".")[0]
-
-    @property
-    def name(self) -> str:
-        return self.key.partition(".")[2]
 
 
 @dataclass(frozen=True)

@@ -51,10 +51,11 @@ def handle(args: argparse.Namespace) -> ExitCode:
     """Simulate, write the log and the metrics file, print the indexes (beside the paper's for T1-T3)."""
     from deltasim.control.plugins import ControllerSpec, parse_controller_args
     from deltasim.metrics import format_table, load_paper_results, paper_indexes
-    from deltasim.plant import route_mujoco_warnings_to_logging
+    from deltasim.plant import plant_for, route_mujoco_warnings_to_logging
     from deltasim.robot.folder import robot_folder
-    from deltasim.runfiles import RunFiles, run_settings, simulate_into
-    from deltasim.simulate import RunConfig, plant_for
+    from deltasim.runconfig import RunConfig
+    from deltasim.runfiles import RunFiles
+    from deltasim.simulate import simulate_into
     from deltasim.trajectory import resolve_trajectory
 
     route_mujoco_warnings_to_logging()
@@ -68,7 +69,7 @@ def handle(args: argparse.Namespace) -> ExitCode:
         robot, trajectory=trajectory, controller=args.ctrl, gains_source=args.gains, parameters_source=model_default(args, robot),
         scenario=scenario, seed=args.seed, fopid_derivative=args.fopid_derivative, controller_args=args.ctrl_args,
     )
-    settings = run_settings(config, plant)
+    settings = config.settings(plant)
     files = RunFiles(output_folder(args.out), config.run_name)
     progress = progress_bar(config.run_name, not args.quiet and sys.stderr.isatty())
     with files.lock():

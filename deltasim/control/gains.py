@@ -1,4 +1,6 @@
-"""Controller gains as data: IOPID and FOPID gain sets, their JSON files and presets.
+"""Controller gains as data: the IOPID and FOPID gain sets' JSON files and presets, and the
+built-in outer loops built from them (`make_controller`). The gain sets themselves belong to their
+controllers (`IOPIDGains` in `deltasim.control.pid`, `FOPIDGains` in `deltasim.control.fopid`).
 
 Presets (``source`` of :func:`load_gains`):
 
@@ -21,14 +23,15 @@ Angel & Viola (2018), eq. (33), Table 4.
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any, cast
 
 from deltasim.config import read_json_file
+from deltasim.control.fopid import FOPIDController, FOPIDGains
+from deltasim.control.pid import IOPIDController, IOPIDGains
 from deltasim.errors import ConfigError, user_file
 from deltasim.names import Controller, GainsPreset
 from deltasim.outputs import write_json
@@ -51,53 +54,6 @@ GAINS_DIR = data_path("gains")
 
 # Named gain sources are `GainsPreset` (anything else is read as a path); controller names are
 # `Controller` (both in `deltasim.names`).
-
-
-def _check_finite_positive(name: str, **values: float) -> None:
-    for key, value in values.items():
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
-            raise ConfigError(f"{name} gain {key} must be a finite non-negative number, got {value!r}")
-
-
-@dataclass(frozen=True)
-class IOPIDGains:
-    """Gains of the integer-order PID of eq. (28): k_p (1/s²), k_i (1/s³), k_d (1/s)."""
-
-    kp: float
-    ki: float
-    kd: float
-
-    def __post_init__(self) -> None:
-        _check_finite_positive("IOPID", kp=self.kp, ki=self.ki, kd=self.kd)
-
-    @classmethod
-    def from_pole_placement(cls, zeta: float, omega_n_rad_s: float, beta_rad_s: float) -> IOPIDGains:
-        """Gains placing the closed-loop poles of eq. (30) at (s + β)(s² + 2ζω_n s + ω_n²) (eq. 33).
-
-        k_p = ω_n² + 2βζω_n, k_i = βω_n², k_d = 2ζω_n + β.
-        """
-        if not (zeta > 0 and omega_n_rad_s > 0 and beta_rad_s > 0):
-            raise ConfigError(
-                f"pole placement needs zeta, omega_n, beta > 0, got {zeta}, {omega_n_rad_s}, {beta_rad_s}"
-            )
-        w, b = float(omega_n_rad_s), float(beta_rad_s)
-        return cls(kp=w * w + 2.0 * b * zeta * w, ki=b * w * w, kd=2.0 * zeta * w + b)
-
-
-@dataclass(frozen=True)
-class FOPIDGains:
-    """Gains of the FOPID of eq. (34)-(35): C(s) = k_p + k_i s^-λ + k_d s^μ."""
-
-    kp: float
-    ki: float
-    kd: float
-    lam: float
-    mu: float
-
-    def __post_init__(self) -> None:
-        _check_finite_positive("FOPID", kp=self.kp, ki=self.ki, kd=self.kd, lam=self.lam, mu=self.mu)
-        if not (0.0 < self.lam < 2.0 and 0.0 < self.mu < 2.0):
-            raise ConfigError(f"FOPID orders must lie in (0, 2), got lam={self.lam}, mu={self.mu}")
 
 
 Gains = IOPIDGains | FOPIDGains
@@ -219,12 +175,8 @@ def make_controller(controller: str, gains: Gains, dt_s: float = 0.001, **option
         )
     factory: Callable[..., Any]
     if controller == Controller.IOPID:
-        from deltasim.control.pid import IOPIDController
-
         factory = cast(Callable[..., Any], IOPIDController)  # both take (gains, dt_s, **options)
     else:
-        from deltasim.control.fopid import FOPIDController
-
         factory = cast(Callable[..., Any], FOPIDController)
     accepted = [name for name in inspect.signature(factory).parameters if name not in ("gains", "dt_s")]
     unknown = sorted(set(options) - set(accepted))

@@ -58,9 +58,10 @@ from deltasim.dynamics import load_parameters
 from deltasim.errors import ConfigError, DeltaSimError, DivergenceError
 from deltasim.kinematics import closed_chain_qpos, home_position_m
 from deltasim.names import Condition, Controller, DerivativeInput, GainsPreset, NameEnum, ParametersPreset, TrajectoryName
-from deltasim.plant import DeltaPlant
+from deltasim.plant import DeltaPlant, plant_for
+from deltasim.runconfig import CONTROL_PERIOD_S, RunConfig
 from deltasim.scenarios import Scenario, compose, load_scenario
-from deltasim.simulate import CONTROL_PERIOD_S, TORQUE_LIMIT_NM, ClosedLoop, RunConfig, build_controller, plant_for
+from deltasim.simulate import TORQUE_LIMIT_NM, ClosedLoop, build_controller
 from deltasim.trajectory import JointReference, TrajectorySpec, joint_reference, resolve_trajectory, validate
 
 __all__ = ["ENV_ID", "OBSERVATION_LAYOUT", "OBSERVATION_SIZE", "ActionMode", "DeltaTrackingEnv", "observation_records",

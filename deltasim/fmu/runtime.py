@@ -57,12 +57,13 @@ from deltasim.plant import (
     DeltaPlant,
     loop_closure_from_violation,
     loop_force_from_efc,
+    plant_for,
     platform_position_from_pose,
     platform_tilt_from_pose,
 )
 from deltasim.record import FIELDS, TIME_FIELD
 from deltasim.scenarios import Scenario
-from deltasim.simulate import LOOP_CLOSURE_LIMIT_M, TORQUE_LIMIT_NM, first_failure, plant_for
+from deltasim.simulate import LOOP_CLOSURE_LIMIT_M, TORQUE_LIMIT_NM, first_failure
 
 __all__ = [
     "LOG_BLOCK_STEPS",
