@@ -417,7 +417,7 @@ def test_a_whole_log_is_read_through_its_summary(full_log, monkeypatch):
     def no_stream(*args, **kwargs):
         raise AssertionError("a whole log must not need the record-by-record scan")
 
-    monkeypatch.setattr(logs, "_scan_stream", no_stream)
+    monkeypatch.setattr(logs.reader, "_scan_stream", no_stream)
     assert len(read_run(full_log)) == N_STEPS
     assert list_channels(full_log)["/state"] == ("deltasim.State", N_STEPS)
     assert logs.read_metadata(full_log) == METADATA
@@ -428,6 +428,6 @@ def test_the_reader_never_reads_a_whole_file():
 
     import deltasim.logs as logs
 
-    source = inspect.getsource(logs)
-    reading = source[source.index("# Reading"):]
+    reading = inspect.getsource(logs.reader)
+    assert "def read_run(" in reading
     assert ".read()" not in reading and "read_bytes" not in reading  # only bounded reads: read(n), read_at
