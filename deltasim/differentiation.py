@@ -66,7 +66,7 @@ def closed_loop_bandwidth_hz(gains) -> float:
     """
     import numpy as np
 
-    from deltasim.control.tuning import loop_response
+    from deltasim.control.loopshape import loop_response
 
     omega = np.logspace(-1, 5, 6001)
     loop = loop_response(gains, omega)

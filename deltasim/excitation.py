@@ -182,7 +182,7 @@ def observation_condition_number(spec: TrajectorySpec, geometry: DeltaGeometry =
     """
     from deltasim.control.ctc import planned_state
     from deltasim.control.gains import load_gains
-    from deltasim.identification import condition_number
+    from deltasim.identification.model import condition_number
 
     kinematics = DeltaKinematics(geometry)
     reference = joint_reference(spec, kinematics, dt_s=dt_s)

@@ -160,11 +160,11 @@ def test_gains_for_crossover_places_the_loop_shape(w_c, lam, mu, pm, slope):
     assert np.all(k > 0)
     g = FOPIDGains(*map(float, k), lam, mu)
     w = np.array([w_c])
-    from deltasim.control.tuning import _phase_slope_deg_per_rad_s, loop_response
+    from deltasim.control.loopshape import loop_response, phase_slope_deg_per_rad_s
 
     assert abs(loop_response(g, w)[0]) == pytest.approx(1.0, abs=1e-9)
     assert math.degrees(np.angle(-loop_response(g, w)[0])) == pytest.approx(pm, abs=1e-9)
-    assert _phase_slope_deg_per_rad_s(g, w)[0] == pytest.approx(slope, abs=1e-9)
+    assert phase_slope_deg_per_rad_s(g, w)[0] == pytest.approx(slope, abs=1e-9)
 
 
 def test_committed_tuned_gains_are_the_tuner_output(preset_result):

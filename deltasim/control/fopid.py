@@ -32,7 +32,6 @@ Angel & Viola (2018), eq. (34)-(37), Fig. 7.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 
 from deltasim.control.fractional import (
     DiscreteStateSpace,
@@ -40,27 +39,12 @@ from deltasim.control.fractional import (
     StateSpaceBank,
     fractional_operator_ss,
 )
-from deltasim.control.pid import LinearOuterLoop, check_gains_non_negative
+from deltasim.control.gain_sets import FOPIDGains
+from deltasim.control.pid import LinearOuterLoop
 from deltasim.errors import ConfigError
 from deltasim.names import DerivativeInput
 
-__all__ = ["FOPIDController", "FOPIDGains"]
-
-
-@dataclass(frozen=True)
-class FOPIDGains:
-    """Gains of the FOPID of eq. (34)-(35): C(s) = k_p + k_i s^-λ + k_d s^μ."""
-
-    kp: float
-    ki: float
-    kd: float
-    lam: float
-    mu: float
-
-    def __post_init__(self) -> None:
-        check_gains_non_negative("FOPID", kp=self.kp, ki=self.ki, kd=self.kd, lam=self.lam, mu=self.mu)
-        if not (0.0 < self.lam < 2.0 and 0.0 < self.mu < 2.0):
-            raise ConfigError(f"FOPID orders must lie in (0, 2), got lam={self.lam}, mu={self.mu}")
+__all__ = ["FOPIDController"]
 
 
 class FOPIDController(LinearOuterLoop):

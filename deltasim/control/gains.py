@@ -1,6 +1,6 @@
 """Controller gains as data: the IOPID and FOPID gain sets' JSON files and presets, and the
-built-in outer loops built from them (`make_controller`). The gain sets themselves belong to their
-controllers (`IOPIDGains` in `deltasim.control.pid`, `FOPIDGains` in `deltasim.control.fopid`).
+built-in outer loops built from them (`make_controller`). The gain sets themselves are
+`deltasim.control.gain_sets` (importable from here too).
 
 Presets (``source`` of :func:`load_gains`):
 
@@ -30,8 +30,7 @@ from pathlib import Path
 from typing import Any, cast
 
 from deltasim.config import read_json_file
-from deltasim.control.fopid import FOPIDController, FOPIDGains
-from deltasim.control.pid import IOPIDController, IOPIDGains
+from deltasim.control.gain_sets import FOPIDGains, Gains, IOPIDGains
 from deltasim.errors import ConfigError, user_file
 from deltasim.names import Controller, GainsPreset
 from deltasim.outputs import write_json
@@ -56,7 +55,6 @@ GAINS_DIR = data_path("gains")
 # `Controller` (both in `deltasim.names`).
 
 
-Gains = IOPIDGains | FOPIDGains
 _GAIN_TYPES = {Controller.FOPID.value: FOPIDGains, Controller.IOPID.value: IOPIDGains}
 
 
@@ -175,8 +173,12 @@ def make_controller(controller: str, gains: Gains, dt_s: float = 0.001, **option
         )
     factory: Callable[..., Any]
     if controller == Controller.IOPID:
+        from deltasim.control.pid import IOPIDController
+
         factory = cast(Callable[..., Any], IOPIDController)  # both take (gains, dt_s, **options)
     else:
+        from deltasim.control.fopid import FOPIDController
+
         factory = cast(Callable[..., Any], FOPIDController)
     accepted = [name for name in inspect.signature(factory).parameters if name not in ("gains", "dt_s")]
     unknown = sorted(set(options) - set(accepted))

@@ -16,47 +16,13 @@ Angel & Viola (2018), eq. (27)-(33).
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
-
 import numpy as np
 
 from deltasim.control.fractional import DiscreteStateSpace, StateSpaceBank, integrator_ss
+from deltasim.control.gain_sets import IOPIDGains
 from deltasim.errors import ConfigError
 
-__all__ = ["IOPIDController", "IOPIDGains", "LinearOuterLoop", "check_gains_non_negative"]
-
-
-def check_gains_non_negative(name: str, **values: float) -> None:
-    """Refuse (`ConfigError`) gains that are not finite non-negative numbers."""
-    for key, value in values.items():
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
-            raise ConfigError(f"{name} gain {key} must be a finite non-negative number, got {value!r}")
-
-
-@dataclass(frozen=True)
-class IOPIDGains:
-    """Gains of the integer-order PID of eq. (28): k_p (1/s²), k_i (1/s³), k_d (1/s)."""
-
-    kp: float
-    ki: float
-    kd: float
-
-    def __post_init__(self) -> None:
-        check_gains_non_negative("IOPID", kp=self.kp, ki=self.ki, kd=self.kd)
-
-    @classmethod
-    def from_pole_placement(cls, zeta: float, omega_n_rad_s: float, beta_rad_s: float) -> IOPIDGains:
-        """Gains placing the closed-loop poles of eq. (30) at (s + β)(s² + 2ζω_n s + ω_n²) (eq. 33).
-
-        k_p = ω_n² + 2βζω_n, k_i = βω_n², k_d = 2ζω_n + β.
-        """
-        if not (zeta > 0 and omega_n_rad_s > 0 and beta_rad_s > 0):
-            raise ConfigError(
-                f"pole placement needs zeta, omega_n, beta > 0, got {zeta}, {omega_n_rad_s}, {beta_rad_s}"
-            )
-        w, b = float(omega_n_rad_s), float(beta_rad_s)
-        return cls(kp=w * w + 2.0 * b * zeta * w, ki=b * w * w, kd=2.0 * zeta * w + b)
+__all__ = ["IOPIDController", "LinearOuterLoop"]
 
 
 class LinearOuterLoop:
