@@ -214,9 +214,13 @@ class RunConfig:
         import mujoco
         import numpy as np
 
+        versions = {"deltasim": __version__, "mujoco": mujoco.__version__, "numpy": np.__version__, "python": _platform.python_version()}
+        return {"run": self.run_name, **self._record(controller), "versions": versions}
+
+    def _record(self, controller: dict) -> dict:
+        """What the metadata says of the run besides its name and the library versions."""
         robot = self.robot
         return {
-            "run": self.run_name,
             "robot": {"name": robot.name, "hash": robot.hash, "path": self.robot_dir},
             "trajectory": self.trajectory.to_dict(),
             "controller": self.controller_spec.label,
@@ -225,22 +229,16 @@ class RunConfig:
             "seed": self.seed,
             "control_period_s": self.dt_s,
             "geometry": self.geometry.to_dict(),
-            "versions": {
-                "deltasim": __version__,
-                "mujoco": mujoco.__version__,
-                "numpy": np.__version__,
-                "python": _platform.python_version(),
-            },
         }
 
     def settings(self, plant: DeltaPlant | None = None) -> dict:
-        """The settings of the run: `settings_from_metadata` of the metadata its log gets.
+        """The settings of the run: what `settings_from_metadata` gives of the metadata its log gets.
 
         Loads the gains and CTC parameters (or a plug-in's module), so a bad source is reported
         here, before a run starts; `plant` (the run's `DeltaPlant`) spares building one for the
         ``robot`` parameter preset.
         """
-        return settings_from_metadata(self.metadata(self.controller_identity(plant)))
+        return _reduced(self._record(self.controller_identity(plant)), self.scenario)
 
     def metrics_identity(self, settings: Mapping[str, Any]) -> dict:
         """What a metrics file records of the run besides its results: its name, trajectory,
@@ -261,6 +259,19 @@ def _plain(value: Any) -> Any:
     return json.loads(json.dumps(value, default=default))
 
 
+def _reduced(record: Mapping[str, Any], scenario: Scenario | None) -> dict:
+    """A run's metadata record reduced to what decides its result (`settings_from_metadata`);
+    `scenario` is the record's scenario parsed (None: one this deltasim cannot read, kept as recorded)."""
+    settings = {k: v for k, v in record.items() if k not in ("run", "versions")}
+    if scenario is not None:
+        settings["scenario"] = scenario.to_dict()
+        if not scenario.draws_random_numbers:
+            settings["seed"] = None
+    if settings.get("controller") != Controller.FOPID:
+        settings.pop("fopid_derivative", None)
+    return _plain(settings)
+
+
 def settings_from_metadata(metadata: Mapping[str, Any]) -> dict:
     """The settings of a run from its log's metadata (`RunConfig.metadata`): what decides its result.
 
@@ -269,20 +280,14 @@ def settings_from_metadata(metadata: Mapping[str, Any]) -> dict:
     into that form); the seed only when the scenario draws random numbers (else None); the
     FOPID's derivative input only for the FOPID.
     """
-    settings = {k: v for k, v in metadata.items() if k not in ("run", "versions")}
-    scenario = settings.get("scenario")
-    if isinstance(scenario, Mapping):
+    recorded = metadata.get("scenario")
+    scenario = None
+    if isinstance(recorded, Mapping):
         try:
-            parsed = Scenario.from_dict(dict(scenario))
+            scenario = Scenario.from_dict(dict(recorded))
         except DeltaSimError:
-            parsed = None  # a scenario this deltasim cannot read: compared as recorded
-        if parsed is not None:
-            settings["scenario"] = parsed.to_dict()
-            if not parsed.draws_random_numbers:
-                settings["seed"] = None
-    if settings.get("controller") != Controller.FOPID:
-        settings.pop("fopid_derivative", None)
-    return _plain(settings)
+            pass  # a scenario this deltasim cannot read: compared as recorded
+    return _reduced(metadata, scenario)
 
 
 def _comparable(settings: Mapping[str, Any]) -> dict:
