@@ -23,6 +23,15 @@ from deltasim.record import (
     Field,
 )
 
+try:  # zstd is the default; the `mcap` package reads it only with `zstandard` installed
+    import zstandard
+except ImportError:  # pragma: no cover - exercised only on machines without zstandard
+    zstandard = None  # type: ignore[assignment]
+try:
+    import lz4.frame as lz4_frame
+except ImportError:  # pragma: no cover
+    lz4_frame = None
+
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 

@@ -32,22 +32,6 @@ from mcap.records import (
 )
 
 from deltasim.errors import LogError
-from deltasim.record import (
-    FIELDS,
-    STATE_TOPIC,
-    TIME_FIELD,
-    StepRecord,
-)
-
-try:  # zstd is the default; the `mcap` package reads it only with `zstandard` installed
-    import zstandard
-except ImportError:  # pragma: no cover - exercised only on machines without zstandard
-    zstandard = None  # type: ignore[assignment]
-try:
-    import lz4.frame as lz4_frame
-except ImportError:  # pragma: no cover
-    lz4_frame = None
-
 from deltasim.logs.format import (
     KNOWN_OPCODES,
     MCAP_MAGIC,
@@ -60,6 +44,14 @@ from deltasim.logs.format import (
     REQUIRED_TOPICS,
     STATUS_NAME,
     decode_metadata_record,
+    lz4_frame,
+    zstandard,
+)
+from deltasim.record import (
+    FIELDS,
+    STATE_TOPIC,
+    TIME_FIELD,
+    StepRecord,
 )
 
 MAX_RECORD_BYTES = 256 * 1024 * 1024

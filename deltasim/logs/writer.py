@@ -44,23 +44,6 @@ from mcap.records import (
 )
 
 from deltasim.errors import LogError
-from deltasim.outputs import partial_path, remove_quietly
-from deltasim.record import (
-    FIELDS,
-    FIELDS_BY_TOPIC,
-    TIME_FIELD,
-    Field,
-)
-
-try:  # zstd is the default; the `mcap` package reads it only with `zstandard` installed
-    import zstandard
-except ImportError:  # pragma: no cover - exercised only on machines without zstandard
-    zstandard = None  # type: ignore[assignment]
-try:
-    import lz4.frame as lz4_frame
-except ImportError:  # pragma: no cover
-    lz4_frame = None
-
 from deltasim.logs.format import (
     CHANNEL_SCHEMAS,
     COMPRESSIONS,
@@ -75,6 +58,15 @@ from deltasim.logs.format import (
     STATUS_NAME,
     dumps_json,
     encode_metadata_record,
+    lz4_frame,
+    zstandard,
+)
+from deltasim.outputs import partial_path, remove_quietly
+from deltasim.record import (
+    FIELDS,
+    FIELDS_BY_TOPIC,
+    TIME_FIELD,
+    Field,
 )
 
 
