@@ -88,6 +88,13 @@ _STEP_ENCODERS = tuple(_message_encoder(fields) for fields in FIELDS_BY_TOPIC.va
 _MESSAGE_HEADER = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log, publish
 
 
+def _is_empty(path: str | os.PathLike) -> bool:
+    try:
+        return os.stat(path).st_size == 0
+    except OSError:
+        return False
+
+
 @lru_cache(maxsize=1)
 def _library_identifier() -> str:
     try:
@@ -165,7 +172,6 @@ class RunLogWriter:
         self._chunk_size = int(chunk_size)
         self._flush_period_ns = int(round(flush_period_s * NS_PER_S))
         self._deadline_ns = self._flush_period_ns
-        self._stream = open(self.partial_path, "wb")
         # Chunk compression and file writes run on one background thread, in submission order:
         # zstd and file I/O release the GIL, so they overlap the simulation's next steps.
         self._io = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap-writer")
@@ -186,7 +192,10 @@ class RunLogWriter:
         self._last_time_s = 0.0
         self._checked = False
 
+        opened = False
         try:
+            self._stream = open(self.partial_path, "wb")
+            opened = True
             self._stream.write(MCAP_MAGIC)
             self._write_record(Header(profile="", library=_library_identifier()))
             ids = {topic: self.add_channel(topic, name, schema)
@@ -199,11 +208,14 @@ class RunLogWriter:
         except BaseException:  # Ctrl-C or a full disk before the log holds anything: leave no file
             self._closed = True
             self._io.shutdown(wait=True)
-            try:
-                self._stream.close()
-            except OSError:
-                pass
-            remove_quietly(self.partial_path)
+            if opened:
+                try:
+                    self._stream.close()
+                except OSError:
+                    pass
+            # ours, or emptied by an open that Ctrl-C interrupted before `opened` was set
+            if opened or _is_empty(self.partial_path):
+                remove_quietly(self.partial_path)
             raise
         # (channel id, message index) of each per-step channel, in `FIELDS_BY_TOPIC` order.
         self._step_channels = [(ids[topic], self._indexes.setdefault(ids[topic], array("Q")))
