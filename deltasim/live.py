@@ -44,7 +44,7 @@ import orjson
 
 from deltasim.errors import ConfigError
 from deltasim.foxglove import SCENE_TOPIC
-from deltasim.logs import CHANNEL_SCHEMAS, EVENTS_TOPIC, METADATA_TOPIC
+from deltasim.logs.format import CHANNEL_SCHEMAS, EVENTS_TOPIC, METADATA_TOPIC
 from deltasim.record import FIELDS_BY_TOPIC, TIME_FIELD
 
 __all__ = [

@@ -312,10 +312,10 @@ def export_ros2(log_path: str | os.PathLike, out_path: str | os.PathLike, robot_
     from mcap.writer import CompressionType, Writer
     from mcap_ros2._dynamic import serialize_dynamic
 
-    from deltasim.logs import list_channels, read_metadata
+    from deltasim.logs.reader import list_channels, read_metadata
     from deltasim.outputs import output_folder, publishing
     from deltasim.replay import plant_of_log, read_log
-    from deltasim.robot import robot_of_run
+    from deltasim.robot.folder import robot_of_run
 
     log, out = Path(log_path), Path(out_path)
     if not log.is_file():

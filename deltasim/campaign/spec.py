@@ -44,7 +44,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from deltasim.campaign.sampling import Distribution, parse_distribution, sample_scenario
+from deltasim.campaign.sampling import Distribution, Parameter, parse_distribution, sample_scenario
 from deltasim.config import read_capped
 from deltasim.effects import EFFECTS
 from deltasim.errors import ConfigError, DeltaSimError
@@ -68,24 +68,6 @@ measurement: 17.0 us per run-step at B = 64 against 14.2 at 256)."""
 MAX_CHUNK_SIZE = 4096
 MAX_SAMPLES = 10_000_000
 MAX_SPEC_BYTES = 1_000_000
-
-
-@dataclass(frozen=True)
-class Parameter:
-    """An effect parameter a spec sets: fixed (`value`) or drawn per sample (`distribution`)."""
-
-    key: str
-    """``effect.parameter``, e.g. ``payload.mass_kg`` (also its table column)."""
-    distribution: Distribution | None = None
-    value: Any = None
-
-    @property
-    def effect(self) -> str:
-        return self.key.partition(".")[0]
-
-    @property
-    def name(self) -> str:
-        return self.key.partition(".")[2]
 
 
 @dataclass(frozen=True)
@@ -281,7 +263,7 @@ def _sha256(path: str) -> str:
 
 def _robot(where: str, campaign: dict, base: Path, robot_dir: str | Path | None, hashes: dict[str, str]):
     """The robot folder of the runs: `robot_dir`, the spec's ``robot`` (relative to the spec), or the authors' delta."""
-    from deltasim.robot import robot_folder
+    from deltasim.robot.folder import robot_folder
 
     text = campaign.get("robot")
     if text is not None and not (isinstance(text, str) and text):
@@ -298,7 +280,7 @@ def _robot(where: str, campaign: dict, base: Path, robot_dir: str | Path | None,
 
 def robot_dir_of(folder) -> str | None:
     """A robot folder as a `RunConfig.robot_dir`: None for the authors' delta."""
-    from deltasim.robot import is_authors_robot
+    from deltasim.robot.folder import is_authors_robot
 
     return None if is_authors_robot(folder) else str(folder.path)
 

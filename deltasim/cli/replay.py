@@ -42,14 +42,14 @@ def handle(args: argparse.Namespace) -> ExitCode:
     log_path = Path(args.log)
     if args.video is not None:  # before reading: a long log need not be read to learn the size is odd
         replay.check_video_options(args.fps, args.width, args.height, args.speed)
-    run = replay.read_log(log_path)
     view = args.view or not (args.info or args.metrics or args.plot or args.video is not None)
     if view:
         from deltasim.viewer import require_display
 
         require_display("render offscreen instead with --video out.mp4")  # before reading: no window, no work
+    run = replay.read_log(log_path)
     if args.robot is not None or args.video is not None or view:
-        from deltasim.robot import robot_of_run
+        from deltasim.robot.folder import robot_of_run
 
         robot_of_run(run.metadata, args.robot, where=str(log_path))  # the log's robot, found before any work
     if not run.complete:

@@ -39,7 +39,7 @@ from deltasim.control.fractional import (
     StateSpaceBank,
     fractional_operator_ss,
 )
-from deltasim.control.gains import FOPIDGains
+from deltasim.control.gain_sets import FOPIDGains
 from deltasim.control.pid import LinearOuterLoop
 from deltasim.errors import ConfigError
 from deltasim.names import DerivativeInput
