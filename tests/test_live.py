@@ -139,9 +139,15 @@ def test_realtime_pacer_keeps_to_the_wall_clock():
     assert 0.4 - 1e-3 <= elapsed <= 0.45
 
 
+def _sigint_as_a_terminal_gives_it():
+    """preexec_fn: SIGINT at its default in the child (a suite started in the background by a
+    non-interactive shell has SIGINT ignored, and a child would inherit that)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _deltasim(*args, **kwargs):
     return subprocess.Popen([sys.executable, "-m", "deltasim.cli", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"}, **kwargs)
+                            text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"}, preexec_fn=_sigint_as_a_terminal_gives_it, **kwargs)
 
 
 @pytest.mark.slow(6)

@@ -121,7 +121,8 @@ def test_ctrl_c_reaches_the_loop_not_the_child_and_the_log_says_why(tmp_path):
     # stops and has the child close the log with the reason
     path = tmp_path / "run.mcap"
     proc = subprocess.run([sys.executable, "-c", KILLED.format(how="killpg(0, signal.SIGINT)"), str(path)],
-                          capture_output=True, text=True, timeout=120, start_new_session=True)
+                          capture_output=True, text=True, timeout=120, start_new_session=True,
+                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # a suite run in the background inherits SIGINT ignored
     assert proc.returncode == -signal.SIGINT and "KeyboardInterrupt" in proc.stderr  # Python's exit on Ctrl-C
     sent = int(proc.stdout.split()[-1])
     run = read_run(tmp_path / "run.partial.mcap")

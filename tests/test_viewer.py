@@ -107,11 +107,17 @@ def assert_shows_the_robot(shot, plant, qpos, path_mm=None):
     assert to_robot.mean() < 0.5 * to_empty.mean(), (to_robot.mean(), to_empty.mean())
 
 
+def _sigint_as_a_terminal_gives_it():
+    """preexec_fn: SIGINT at its default in the child (a suite started in the background by a
+    non-interactive shell has SIGINT ignored, and a child would inherit that)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _deltasim(display, *args, cwd):
     env = {**os.environ, "DISPLAY": display, "PYTHONUNBUFFERED": "1"}
     env.pop("MUJOCO_GL", None)
     return subprocess.Popen([sys.executable, "-m", "deltasim.cli", *args], cwd=cwd, env=env, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=_sigint_as_a_terminal_gives_it)
 
 
 @pytest.mark.slow(12)
