@@ -74,6 +74,9 @@ PACED_LAG_S = 0.05
 first block): a block reaches the server just after the loop finished it, up to one block ahead."""
 TIME_EVERY_NS = 10_000_000
 """A paced stream tells clients the time at most every 10 ms of simulated time."""
+CLOSE_GRACE_S = 0.25
+"""Closing waits this long while a client is subscribed: the server sends from its own threads, and
+stopping it at once could drop the run's last messages on their way."""
 _NS_PER_S = 1_000_000_000
 
 
@@ -211,6 +214,7 @@ class LiveServer:
         except Exception as exc:  # foxglove raises RuntimeError with the OS's reason
             raise ConfigError(f"--live {address.host}:{address.port}: the Foxglove server could not start: {exc}") from None
         self._closed = False
+        self._channels: list[Any] = []
 
     @property
     def port(self) -> int:
@@ -220,7 +224,9 @@ class LiveServer:
     def add_channel(self, topic: str, schema_name: str, json_schema: Mapping[str, Any]):
         """A JSON channel with a JSON schema, advertised to every client; returns the channel."""
         schema = self._foxglove.Schema(name=schema_name, encoding="jsonschema", data=orjson.dumps(dict(json_schema)))
-        return self._foxglove.Channel(topic, schema=schema, message_encoding="json", context=self._context)
+        channel = self._foxglove.Channel(topic, schema=schema, message_encoding="json", context=self._context)
+        self._channels.append(channel)
+        return channel
 
     def log(self, channel, time_ns: int, data: bytes) -> None:
         """Send one JSON message on `channel` to its subscribers (and keep it if the topic is latched)."""
@@ -234,9 +240,11 @@ class LiveServer:
         self._server.broadcast_time(int(time_ns))
 
     def close(self) -> None:
-        """Stop the server (every client is disconnected). Idempotent."""
+        """Stop the server (every client is disconnected), after `CLOSE_GRACE_S` if one is subscribed. Idempotent."""
         if not self._closed:
             self._closed = True
+            if any(channel.has_sinks() for channel in self._channels):
+                time.sleep(CLOSE_GRACE_S)
             self._server.stop()
 
 
