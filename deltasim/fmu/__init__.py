@@ -2,10 +2,9 @@
 let it drive deltasim's MuJoCo robot (``deltasim export-fmu``, ``docs/fmu.md``).
 
 * `deltasim.fmu.variables` — the FMU's variables, value references and units;
-* `deltasim.fmu.manifest` — what an FMU carries and the checks at instantiation;
-* `deltasim.fmu.runtime` — the plant inside the FMU (sub-stepping, envelope, state, log), without FMI;
-* `deltasim.fmu.slave` — pythonfmu's slave class mapped onto the runtime (imports pythonfmu);
-* `deltasim.fmu.build` — `export_fmu` (imports pythonfmu when it runs).
+* `deltasim.fmu.manifest` — what an FMU carries besides its code, for people and tools;
+* `deltasim.fmu.native` — the slave in C (``native/deltasim_plant.c``) on MuJoCo's C library, compiled and cached;
+* `deltasim.fmu.build` — `export_fmu`: the model description, the resources and the archive.
 
-Nothing here is imported by ``import deltasim``; pythonfmu and FMPy are the ``[fmi]`` extra.
+Nothing here is imported by ``import deltasim``; the FMU itself needs neither Python nor deltasim.
 """

@@ -2,11 +2,11 @@
 
 The manifest records what the plant inside the FMU is — the deltasim version that exported it, the
 robot's geometry and model files (each with its sha256), the plant-side scenario, the default
-start position — and what was left to the importing controller. The FMU reads it when it is
-instantiated and refuses to start (a clear message, no instance) when deltasim is missing or of
-another version, or when a model file is missing or differs from the one exported.
+start position, the platform its binaries need — and what was left to the importing controller.
+It is for people and tools (`read_manifest`); the C slave reads the same facts from
+``deltasim_plant.cfg`` (`deltasim.fmu.build`) and checks the model files' sha256 itself.
 
-Standard library only (plus deltasim's own errors), so the check runs before MuJoCo is touched.
+Standard library only (plus deltasim's own errors).
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ MAX_MANIFEST_BYTES = 2**20
 
 
 class FmuResourceError(ConfigError):
-    """An FMU whose resources are missing, altered, or need another deltasim than the one installed."""
+    """An FMU whose resources are missing or altered."""
 
 
 def _sha256_file(path: Path) -> str:
@@ -143,25 +143,15 @@ class FmuManifest:
         return manifest
 
 
-def read_manifest(resources: str | os.PathLike, installed_version: str | None = None) -> FmuManifest:
+def read_manifest(resources: str | os.PathLike) -> FmuManifest:
     """Read and check an FMU's manifest and model files in its (extracted) ``resources`` folder.
-
-    Parameters
-    ----------
-    resources
-        The FMU's resources folder.
-    installed_version
-        deltasim's version running the FMU (default: the imported one); it must equal the
-        exporting version, since the FMU's code is that of the installed deltasim.
 
     Raises
     ------
     FmuResourceError
-        If the manifest or a model file is missing or altered, or the versions differ (the
-        message says which file, or which versions, and what to do).
+        If the manifest or a model file is missing or altered (the message says which file and
+        what to do).
     """
-    if installed_version is None:
-        from deltasim import __version__ as installed_version
     root = Path(resources)
     path = root / MANIFEST_FILE
     if not path.is_file():
@@ -172,10 +162,6 @@ def read_manifest(resources: str | os.PathLike, installed_version: str | None = 
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise FmuResourceError(f"{path}: not readable as JSON: {exc}") from None
     manifest = FmuManifest.from_dict(data, str(path))
-    if manifest.deltasim_version != installed_version:
-        raise FmuResourceError(f"this FMU was exported by deltasim {manifest.deltasim_version} but the Python running it has deltasim "
-                               f"{installed_version}: install deltasim {manifest.deltasim_version} there, or export the FMU again "
-                               "with the installed one")
     model = root / MODEL_FOLDER
     for name, digest in manifest.files.items():
         file = model / name

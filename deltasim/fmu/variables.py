@@ -1,11 +1,11 @@
 """The FMU's interface: its variables, their value references and units (one table for the slave,
 the model description, the docs and the tests).
 
-Value references are the variables' positions in `VARIABLES` (pythonfmu numbers them in the order
-they are registered). Units are declared in the model description's ``UnitDefinitions`` with their
+Value references are the variables' positions in `VARIABLES`; the C slave
+(``native/deltasim_plant.c``) numbers them the same way (a test checks it). Units are declared in the model description's ``UnitDefinitions`` with their
 SI base-unit exponents, so an importing tool can check and convert them.
 
-Standard library only: the command line and the tests read it without pythonfmu.
+Standard library only.
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ from dataclasses import dataclass
 __all__ = [
     "ALPHA",
     "ALPHA_DOT",
-    "LOG_PATH",
     "LOOP_CLOSURE_ERROR",
     "MODEL_IDENTIFIER",
     "PAYLOAD_MASS",
@@ -42,8 +41,6 @@ class FmuVariable:
     unit: str | None
     """A key of `UNITS`, or None (a string)."""
     description: str
-    type: str = "Real"
-    """``Real`` or ``String``."""
 
 
 UNITS: dict[str, dict[str, float]] = {
@@ -65,7 +62,6 @@ POSITION = tuple(f"position[{i}]" for i in _JOINTS)
 LOOP_CLOSURE_ERROR = "loop_closure_error"
 START_POSITION = tuple(f"start_position[{i}]" for i in _JOINTS)
 PAYLOAD_MASS = "payload_mass"
-LOG_PATH = "log_path"
 
 VARIABLES: tuple[FmuVariable, ...] = (
     *(FmuVariable(n, "input", "N.m", f"motor torque at shoulder {i}, positive when it lifts the arm (held over the communication step)")
@@ -79,8 +75,6 @@ VARIABLES: tuple[FmuVariable, ...] = (
     *(FmuVariable(n, "parameter", "mm", f"platform position at the start, {a} in the base frame; the robot starts at rest with every loop closed")
       for a, n in zip(_AXES, START_POSITION)),
     FmuVariable(PAYLOAD_MASS, "parameter", "kg", "mass welded under the platform (0: none); the controller does not know it"),
-    FmuVariable(LOG_PATH, "parameter", None,
-                "file the FMU writes its MCAP run log to as it runs (the format of deltasim run); empty: no log", type="String"),
 )
 """Every variable, in value-reference order."""
 
