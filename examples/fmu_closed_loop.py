@@ -6,8 +6,7 @@ velocities, computes the torques, sets them, and asks the FMU to advance. ::
 
     deltasim export-fmu --out delta.fmu
     python examples/fmu_closed_loop.py delta.fmu --traj T1 --step-ms 1      # = deltasim run --traj T1 --ctrl fopid
-    python examples/fmu_closed_loop.py delta.fmu --traj T1 --step-ms 5 --log fmu_T1.mcap
-    deltasim replay fmu_T1.mcap --info
+    python examples/fmu_closed_loop.py delta.fmu --traj T1 --step-ms 5
 
 With a 1 ms step the host repeats what ``deltasim run`` does, operation for operation, and prints
 the same indexes; with a longer step the controller runs at that rate and the FMU holds its torque
@@ -78,13 +77,12 @@ def fmi_callbacks(on_message: Callable[[int, str], None]) -> fmi2CallbackFunctio
     return callbacks
 
 
-def closed_loop(fmu_path: str, trajectory: str = "T1", step_s: float = 0.001, log_path: str = "",
+def closed_loop(fmu_path: str, trajectory: str = "T1", step_s: float = 0.001,
                 on_message: Callable[[int, str], None] | None = None, payload_kg: float | None = None) -> ClosedLoopRun:
     """Run `trajectory` with deltasim's FOPID (Table 4 gains, the authors' θ) on the host, the FMU as the plant.
 
     The controller runs every `step_s` (its filters discretised for that period); the FMU advances
-    `step_s` per call. `log_path` asks the FMU to write its MCAP log there; `payload_kg` sets its
-    payload parameter (None: the FMU's default).
+    `step_s` per call. `payload_kg` sets its payload parameter (None: the FMU's default).
     """
     kinematics = DeltaKinematics(PAPER_GEOMETRY)
     reference = joint_reference(resolve_trajectory(trajectory, kinematics), kinematics, dt_s=step_s)
@@ -106,8 +104,6 @@ def closed_loop(fmu_path: str, trajectory: str = "T1", step_s: float = 0.001, lo
         fmu.setReal([vr[name] for name in START], (reference.position_m[0] * 1e3).tolist())  # start where the plan starts
         if payload_kg is not None:
             fmu.setReal([vr["payload_mass"]], [payload_kg])
-        if log_path:
-            fmu.setString([vr["log_path"]], [log_path])
         fmu.exitInitializationMode()
 
         n = len(reference)
@@ -125,9 +121,6 @@ def closed_loop(fmu_path: str, trajectory: str = "T1", step_s: float = 0.001, lo
         fmu.terminate()
     finally:
         fmu.freeInstance()
-        # Unload the FMU's library while Python still runs: pythonfmu 0.7's binary releases Python
-        # objects when it is unloaded, and at process exit that is after Python has finalised
-        # (a corrupted heap, "corrupted double-linked list", on about one exit in three).
         fmu.freeLibrary()
         shutil.rmtree(unzipped, ignore_errors=True)
     indexes = performance_indexes(reference.position_m * 1e3, seen[:, 6:9], reference.alpha_rad, seen[:, 0:3],
@@ -140,15 +133,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("fmu", help="an FMU written by deltasim export-fmu")
     parser.add_argument("--traj", default="T1", help="T1, T2, T3 or a trajectory JSON file (default %(default)s)")
     parser.add_argument("--step-ms", type=float, default=1.0, help="communication step = control period, a whole number of ms (default %(default)g)")
-    parser.add_argument("--log", default="", help="ask the FMU to write its MCAP log here")
     args = parser.parse_args(argv)
-    run = closed_loop(args.fmu, args.traj, args.step_ms / 1e3, args.log)
+    run = closed_loop(args.fmu, args.traj, args.step_ms / 1e3)
     n = len(run.t_s)
     print(f"{args.traj} through {args.fmu}: {n} communication steps of {args.step_ms:g} ms in {run.wall_s:.2f} s "
           f"({run.wall_s / n * 1e6:.0f} us per step, host -> FMU -> host)")
     print(format_table(run.indexes))
-    if args.log:
-        print(f"log:     {args.log}")
     return 0
 
 

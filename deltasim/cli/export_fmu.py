@@ -14,8 +14,9 @@ def add_parser(sub) -> None:
     p = sub.add_parser(
         "export-fmu", help="write the plant as an FMI 2.0 co-simulation FMU (keep your Simulink or Modelica controller)",
         description="Write deltasim's MuJoCo plant of the robot as an FMI 2.0 co-simulation FMU: torques in; joint angles, velocities, "
-                    "platform position and loop-closure error out; MuJoCo steps at 1 ms inside. The FMU runs in Python: the "
-                    "importing tool's Python needs this deltasim installed (docs/fmu.md).")
+                    "platform position and loop-closure error out; MuJoCo steps at 1 ms inside. The FMU's code is C on MuJoCo's C "
+                    "library, compiled here with the system C compiler (once, then cached): the importing machine needs neither "
+                    "Python nor deltasim (docs/fmu.md).")
     p.add_argument("--out", type=Path, default=Path("delta.fmu"), metavar="FILE.fmu", help="the FMU to write (default %(default)s)")
     p.add_argument("--robot", type=Path, metavar="DIR",
                    help="a robot folder (deltasim model --geometry ROBOT.json --out DIR); default: the built-in robot")
@@ -31,7 +32,6 @@ def add_parser(sub) -> None:
 
 def handle(args: argparse.Namespace) -> ExitCode:
     """Build the FMU and say what is in it."""
-    from deltasim import __version__
     from deltasim.fmu.build import export_fmu
     from deltasim.plant import route_mujoco_warnings_to_logging
     from deltasim.scenarios import Scenario, resolve_scenario
@@ -42,13 +42,13 @@ def handle(args: argparse.Namespace) -> ExitCode:
     m = exported.manifest
     robot = f"{m.robot['name']} ({m.robot['hash']})" if m.robot else "the built-in robot (the authors' prototype)"
     applied = Scenario.from_dict(m.scenario).describe()
-    print(f"fmu:       {exported.path} ({exported.size_bytes / 1024:.0f} KiB, FMI 2.0 co-simulation, model {m.model_sha256[:12]})")
+    print(f"fmu:       {exported.path} ({exported.size_bytes / 1024:.0f} KiB, FMI 2.0 co-simulation, GUID {exported.guid})")
     print(f"robot:     {robot}")
     print(f"inside:    {applied}; mechanical stops")
     if m.left_to_controller:
         print(f"left out:  {', '.join(m.left_to_controller)}: the importing controller's to apply")
     start = ", ".join(f"{v:g}" for v in m.start_position_mm)
-    print(f"defaults:  start_position = ({start}) mm, payload_mass = {(m.scenario.get('payload') or {}).get('mass_kg', 0.0):g} kg, "
-          "log_path = '' (no log)")
-    print(f"needs:     Python >= 3.11 with deltasim {__version__} installed where the FMU is imported")
+    print(f"defaults:  start_position = ({start}) mm, payload_mass = {(m.scenario.get('payload') or {}).get('mass_kg', 0.0):g} kg")
+    needs = ", ".join(f"{name.lower()} >= {version}" for name, version in exported.requirements.items()) or "(objdump not found)"
+    print(f"needs:     Linux x86-64 with {needs} where the FMU is imported (no Python, no deltasim)")
     return ExitCode.OK

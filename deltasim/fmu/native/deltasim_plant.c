@@ -1074,13 +1074,13 @@ static const char* state_refusal(const Plant* p, const StateHeader* h, size_t si
     snprintf(why, why_size, "the state is of another FMU (another robot model)");
     return why;
   }
-  if (h->nstate != p->nstate || size != state_size(p)) {
-    snprintf(why, why_size, "the state's %zu bytes do not fit this FMU's state of %zu (a damaged or truncated state)", size, state_size(p));
-    return why;
-  }
   if (h->payload_kg != p->payload_kg || h->start_time_s != p->start_time_s) {
     snprintf(why, why_size, "the state is of an instance with payload_mass %.17g kg and start time %.17g s; this one has %.17g kg, %.17g s",
              h->payload_kg, h->start_time_s, p->payload_kg, p->start_time_s);
+    return why;
+  }
+  if (h->nstate != p->nstate || size != state_size(p)) {
+    snprintf(why, why_size, "the state's %zu bytes do not fit this FMU's state of %zu (a damaged or truncated state)", size, state_size(p));
     return why;
   }
   return NULL;
