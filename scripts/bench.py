@@ -23,10 +23,11 @@ Prints:
    against that loop step, and with a zero residual on the built-in FOPID against the loop step
    of ``simulate`` with the FOPID (aim <= 2x). Each pair is measured alternately, best kept.
    Needs the rl extra (skipped without gymnasium);
-9. the plant as an FMU (``deltasim export-fmu``, the ``[fmi]`` extra): the same host-side FOPID loop
-   over --traj driving `DeltaPlant.step` directly, the FMU's runtime without FMI, and the FMU
-   through FMPy (getReal, setReal, doStep: host -> FMU -> host), per communication step of 1 ms
-   and of 5 ms; skipped without pythonfmu and FMPy (--no-fmu skips it too);
+9. the plant as a native FMU (``deltasim export-fmu``; FMPy from the ``[fmi]`` extra): a 1 ms
+   communication step through FMPy (doStep alone, and getReal + setReal + doStep) against raw
+   mj_step of the same model, measured alternately in the same run (aim <= 1.3x); and the
+   host-side FOPID loop over --traj through FMPy against the same loop on `DeltaPlant.step`;
+   skipped without FMPy or a C compiler (--no-fmu skips it, --only-fmu runs only it);
 10. with --dask: the overhead of Dask distributed (a LocalCluster, `deltasim.executors.DaskExecutor`)
     against a bare process pool (`ProcessExecutor`) with the same number of worker processes, on
     the same campaign tasks (T1 x FOPID/IOPID x --dask-samples samples in chunks of
@@ -34,7 +35,7 @@ Prints:
 11. with --campaign: the wall time of ``deltasim campaign examples/campaigns/throughput.toml``
     (1000 samples x 2 controllers on T1) as a process, against its physics floor.
 
-Usage: python scripts/bench.py [--traj T1] [--ctrl fopid] [--repeat 3] [--process-repeat 5] [--batch] [--jobs 2] [--env-repeat 5] [--no-fmu]
+Usage: python scripts/bench.py [--traj T1] [--ctrl fopid] [--repeat 3] [--process-repeat 5] [--batch] [--jobs 2] [--env-repeat 5] [--no-fmu] [--only-fmu]
                                [--dask] [--dask-samples 16] [--dask-chunk 4] [--dask-repeat 3] [--only-dask] [--campaign]
 """
 
@@ -337,72 +338,133 @@ def _fopid(step_s: float, reference):
     return ctc
 
 
-def fmu_costs(traj: str, repeat: int) -> dict[tuple[str, float], float]:
-    """Best seconds per communication step of a host-side FOPID loop over `traj`, by (plant, step):
-    ``direct`` (`DeltaPlant.step`), ``runtime`` (the FMU's `FmuPlant.advance`, no FMI) and ``fmpy``
-    (FMPy's getReal, setReal, doStep on the exported FMU), for 1 ms and 5 ms steps."""
+def fmu_costs(traj: str, repeat: int, steps: int = 5000) -> dict[str, list[float]]:
+    """Seconds per 1 ms step, per round (`repeat` rounds, the measures alternated within each):
+
+    * ``raw``: `raw_physics` (a Python loop of mj_step, held by the static torque near home);
+    * ``do_step``: the FMU through FMPy, ``doStep`` alone with the same torque held (the FMU put
+      back at its saved start state every 500 steps, outside the timing, as `raw_physics` does);
+    * ``exchange``: ``getReal`` of the joint state, ``setReal`` of the torques, ``doStep``;
+    * ``exchange_ctypes``: the same three calls into the library FMPy loaded, through ctypes with
+      the arrays built once (as a C host calls an FMU: without FMPy's per-call wrapping);
+    * ``direct_fopid`` and ``fmpy_fopid``: the host-side FOPID loop over `traj` driving
+      `DeltaPlant.step`, and driving the FMU through FMPy.
+    """
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave
 
-    from deltasim.fmu.build import export_fmu, stage_resources
-    from deltasim.fmu.runtime import FmuPlant, PlantParameters
+    from deltasim.fmu.build import export_fmu
     from deltasim.fmu.variables import ALPHA, ALPHA_DOT, TORQUE
     from deltasim.plant import DeltaPlant
     from deltasim.trajectory import joint_reference, named_trajectory
 
-    best: dict[tuple[str, float], float] = {}
+    rounds: dict[str, list[float]] = {k: [] for k in ("raw", "do_step", "exchange", "exchange_ctypes", "direct_fopid", "fmpy_fopid")}
+    hold = DeltaPlant().holding_torque_nm(np.array([0.0, 0.0, 0.36])).tolist()
+    reference = joint_reference(named_trajectory(traj), DeltaPlant().kinematics, dt_s=0.001)
+    n, start = len(reference), reference.position_m[0]
+    t_s = reference.t_s.tolist()
     with tempfile.TemporaryDirectory() as tmp:
         fmu_path = export_fmu(Path(tmp) / "delta.fmu").path
         description = read_model_description(str(fmu_path))
         vr = {v.name: v.valueReference for v in description.modelVariables}
         unzipped = extract(str(fmu_path), unzipdir=str(Path(tmp) / "unzipped"))
-        resources = Path(tmp) / "resources"
-        resources.mkdir()
-        manifest = stage_resources(resources)
         outputs, inputs = [vr[n] for n in (*ALPHA, *ALPHA_DOT)], [vr[n] for n in TORQUE]
-        for step_s in (0.001, 0.005):
-            reference = joint_reference(named_trajectory(traj), DeltaPlant().kinematics, dt_s=step_s)
-            n, start = len(reference), reference.position_m[0]
-            for _ in range(repeat):
-                plant, ctc = DeltaPlant(), _fopid(step_s, reference)
-                plant.reset(start)
-                substeps = range(round(step_s / 0.001))
-                t0 = time.perf_counter()
-                for k in range(n):
-                    torque = ctc.torque_at(k, plant.alpha_view, plant.alpha_dot_view)
-                    for _ in substeps:
-                        plant.step(torque)
-                elapsed = time.perf_counter() - t0
-                best[("direct", step_s)] = min(best.get(("direct", step_s), math.inf), elapsed / n)
 
-                runtime, ctc = FmuPlant(resources, manifest, PlantParameters(tuple(start * 1e3), 0.0)), _fopid(step_s, reference)
-                t0 = time.perf_counter()
-                for k in range(n):
-                    runtime.torque_nm[:] = ctc.torque_at(k, runtime.alpha_rad, runtime.alpha_dot_rad_s)
-                    runtime.advance(runtime.time_s, step_s)
-                elapsed = time.perf_counter() - t0
-                best[("runtime", step_s)] = min(best.get(("runtime", step_s), math.inf), elapsed / n)
+        def instance(start_mm: list[float] | None = None) -> FMU2Slave:
+            fmu = FMU2Slave(guid=description.guid, unzipDirectory=unzipped, modelIdentifier=description.coSimulation.modelIdentifier,
+                            instanceName="bench")
+            fmu.instantiate()
+            fmu.setupExperiment(startTime=0.0)
+            fmu.enterInitializationMode()
+            if start_mm is not None:
+                fmu.setReal([vr[f"start_position[{i}]"] for i in (1, 2, 3)], start_mm)
+            fmu.exitInitializationMode()
+            return fmu
 
-                fmu = FMU2Slave(guid=description.guid, unzipDirectory=unzipped, modelIdentifier=description.coSimulation.modelIdentifier,
-                                instanceName="bench")
-                fmu.instantiate()
-                fmu.setupExperiment(startTime=0.0)
-                fmu.enterInitializationMode()
-                fmu.setReal([vr[f"start_position[{i}]"] for i in (1, 2, 3)], (start * 1e3).tolist())
-                fmu.exitInitializationMode()
-                ctc = _fopid(step_s, reference)
-                t_s = reference.t_s.tolist()
+        def held(exchange: bool, raw_ctypes: bool = False) -> float:
+            import ctypes
+
+            fmu = instance()
+            fmu.setReal(inputs, hold)
+            saved = fmu.getFMUState()
+            elapsed, done = 0.0, 0
+            get_real, set_real, do_step = fmu.getReal, fmu.setReal, fmu.doStep
+            c_get, c_set, c_step = fmu.dll.fmi2GetReal, fmu.dll.fmi2SetReal, fmu.dll.fmi2DoStep
+            c_step.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int]
+            c_out, c_in = (ctypes.c_uint * 6)(*outputs), (ctypes.c_uint * 3)(*inputs)
+            c_values, c_torque, component = (ctypes.c_double * 6)(), (ctypes.c_double * 3)(*hold), fmu.component
+            while done < steps:
+                fmu.setFMUState(saved)
                 t0 = time.perf_counter()
-                for k in range(n):
-                    y = np.array(fmu.getReal(outputs))
-                    fmu.setReal(inputs, ctc.torque_at(k, y[:3], y[3:]).tolist())
-                    fmu.doStep(currentCommunicationPoint=t_s[k], communicationStepSize=step_s)
-                elapsed = time.perf_counter() - t0
-                fmu.terminate()
-                fmu.freeInstance()
-                fmu.freeLibrary()  # while Python runs (docs/fmu.md)
-                best[("fmpy", step_s)] = min(best.get(("fmpy", step_s), math.inf), elapsed / n)
-    return best
+                if raw_ctypes:
+                    for k in range(500):
+                        c_get(component, c_out, 6, c_values)
+                        c_set(component, c_in, 3, c_torque)
+                        if c_step(component, k * 0.001, 0.001, 1):
+                            raise RuntimeError("the FMU refused a step")
+                elif exchange:
+                    for k in range(500):
+                        get_real(outputs)
+                        set_real(inputs, hold)
+                        do_step(k * 0.001, 0.001)
+                else:
+                    for k in range(500):
+                        do_step(k * 0.001, 0.001)
+                elapsed += time.perf_counter() - t0
+                done += 500
+            fmu.freeFMUState(saved)
+            fmu.terminate()
+            fmu.freeInstance()
+            return elapsed / done
+
+        for _ in range(repeat):
+            rounds["raw"].append(raw_physics(0.0, steps))
+            rounds["do_step"].append(held(exchange=False))
+            rounds["exchange"].append(held(exchange=True))
+            rounds["exchange_ctypes"].append(held(exchange=True, raw_ctypes=True))
+            plant, ctc = DeltaPlant(), _fopid(0.001, reference)
+            plant.reset(start)
+            t0 = time.perf_counter()
+            for k in range(n):
+                plant.step(ctc.torque_at(k, plant.alpha_view, plant.alpha_dot_view))
+            rounds["direct_fopid"].append((time.perf_counter() - t0) / n)
+            fmu, ctc = instance((start * 1e3).tolist()), _fopid(0.001, reference)
+            t0 = time.perf_counter()
+            for k in range(n):
+                y = np.array(fmu.getReal(outputs))
+                fmu.setReal(inputs, ctc.torque_at(k, y[:3], y[3:]).tolist())
+                fmu.doStep(currentCommunicationPoint=t_s[k], communicationStepSize=0.001)
+            rounds["fmpy_fopid"].append((time.perf_counter() - t0) / n)
+            fmu.terminate()
+            fmu.freeInstance()
+    return rounds
+
+
+def fmu_section(traj: str, repeat: int) -> None:
+    """Print section 9: the native FMU's 1 ms step through FMPy against raw mj_step, same run."""
+    try:
+        import fmpy  # noqa: F401
+    except ImportError:
+        print("\n9. the FMU: skipped (pip install 'deltasim[fmi]')")
+        return
+    from deltasim.errors import ConfigError
+
+    try:
+        rounds = fmu_costs(traj, repeat)
+    except ConfigError as exc:
+        print(f"\n9. the FMU: skipped ({exc})")
+        return
+    print(f"\n9. the plant as a native FMU through FMPy, per 1 ms communication step ({repeat} alternated rounds: best, range; "
+          "ratios per round against that round's raw mj_step)")
+    raw = rounds["raw"]
+    label = {"raw": "raw mj_step (Python loop)", "do_step": "FMPy doStep alone", "exchange": "FMPy getReal + setReal + doStep", "exchange_ctypes": "the same, ctypes calls (no FMPy wrapping)",
+             "direct_fopid": f"{traj} FOPID on the host, DeltaPlant.step", "fmpy_fopid": f"{traj} FOPID on the host, through FMPy"}
+    for key, values in rounds.items():
+        ratios = [v / r for v, r in zip(values, raw)]
+        print(f"   {label[key]:<40} {min(values) * 1e6:6.1f} us ({min(values) * 1e6:.1f}-{max(values) * 1e6:.1f}); "
+              f"{min(ratios):4.2f}-{max(ratios):4.2f}x raw" + ("  (aim <= 1.3x)" if key == "exchange" else ""))
+    fopid = [f / d for f, d in zip(rounds["fmpy_fopid"], rounds["direct_fopid"])]
+    print(f"   the FOPID loop through FMPy costs {min(fopid):4.2f}-{max(fopid):4.2f}x the same loop on DeltaPlant.step")
 
 
 # -- 11. the 1000-sample x 2-controller T1 campaign -----------------------------------------------------
@@ -533,12 +595,16 @@ def main() -> None:
     parser.add_argument("--no-fmu", action="store_true", help="skip section 9 (the FMU)")
     parser.add_argument("--dask", action="store_true", help="also measure Dask's overhead against a process pool (section 10)")
     parser.add_argument("--campaign", action="store_true", help="also run the 1000-sample x 2-controller T1 campaign (section 11, ~5 min)")
+    parser.add_argument("--only-fmu", action="store_true", help="only section 9")
     parser.add_argument("--only-dask", action="store_true", help="only section 10")
     parser.add_argument("--only-campaign", action="store_true", help="only section 11")
     parser.add_argument("--dask-samples", type=int, default=16, help="samples of the section-10 campaign (x 2 controllers)")
     parser.add_argument("--dask-chunk", type=int, default=4, help="samples per task in section 10")
     parser.add_argument("--dask-repeat", type=int, default=3)
     args = parser.parse_args()
+    if args.only_fmu:
+        fmu_section(args.traj, args.repeat)
+        return
     if args.only_dask:
         print_dask_overhead(args.jobs, args.dask_samples, args.dask_chunk, args.dask_repeat)
         return
@@ -591,22 +657,7 @@ def main() -> None:
     user_controller_and_env(max(1, args.env_repeat))
 
     if not args.no_fmu:
-        try:
-            import fmpy  # noqa: F401
-            import pythonfmu  # noqa: F401
-        except ImportError:
-            print("\n9. the FMU: skipped (pip install 'deltasim[fmi]')")
-        else:
-            costs = fmu_costs(args.traj, args.repeat)
-            print(f"\n9. the plant as an FMU, {args.traj} with the FOPID on the host side (best of {args.repeat}; per communication step)")
-            for step_s in (0.001, 0.005):
-                direct, runtime, through = costs[("direct", step_s)], costs[("runtime", step_s)], costs[("fmpy", step_s)]
-                physics_s = physics * round(step_s / 0.001)
-                print(f"   {step_s * 1e3:g} ms step: DeltaPlant.step loop {direct * 1e6:6.1f} us ({direct / physics_s:4.2f}x physics); "
-                      f"FMU runtime, no FMI {runtime * 1e6:6.1f} us ({runtime / physics_s:4.2f}x); "
-                      f"FMPy -> FMU -> FMPy {through * 1e6:6.1f} us ({through / physics_s:4.2f}x physics, "
-                      f"{through / direct:4.2f}x the direct loop, +{(through - direct) * 1e6:5.1f} us)")
-
+        fmu_section(args.traj, args.repeat)
 
     if args.batch:
         with tempfile.TemporaryDirectory() as tmp:

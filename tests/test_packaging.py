@@ -45,6 +45,11 @@ RUNTIME_FILES = (
     "deltasim/data/parameters/physical_T1.json",
     "deltasim/data/parameters/paper_T1.json",
     "deltasim/data/reference/README.md",
+    "deltasim/fmu/native/deltasim_plant.c",  # compiled by export-fmu
+    "deltasim/fmu/native/fmi2/fmi2Functions.h",
+    "deltasim/fmu/native/fmi2/fmi2FunctionTypes.h",
+    "deltasim/fmu/native/fmi2/fmi2TypesPlatform.h",
+    "deltasim/fmu/native/fmi2/PROVENANCE.md",
     "deltasim/data/reference/authors_theta.csv",
     "deltasim/data/reference/authors_planner_xyz_mm.txt",
     "deltasim/data/reference/authors_planner_joint_rad.txt",
