@@ -32,6 +32,40 @@
 #define DS_EXPORT __attribute__((visibility("default")))
 #endif
 
+#ifdef _WIN32
+/* Windows looks for a DLL's dependencies beside the program, not beside the DLL: the slave loads
+ * mujoco.dll from its own folder itself (at the first fmi2Instantiate) and calls MuJoCo through
+ * these pointers. Elsewhere the dynamic linker finds libmujoco through the rpath $ORIGIN. */
+#define DS_MUJOCO_FUNCTIONS(X) X(mj_loadXML) X(mj_parseXML) X(mj_compile) X(mj_deleteSpec) X(mjs_getError) X(mjs_findBody) \
+  X(mjs_findElement) X(mjs_asSite) X(mjs_addBody) X(mjs_addGeom) X(mjs_setName) X(mj_name2id) X(mj_makeData) X(mj_resetData) \
+  X(mj_forward) X(mj_stateSize) X(mj_deleteData) X(mj_deleteModel) X(mj_step) X(mj_fwdPosition) X(mj_getState) X(mj_setState)
+#define DS_FIELD(name) __typeof__(&name) name;
+static struct { DS_MUJOCO_FUNCTIONS(DS_FIELD) void (**user_warning)(const char*); int loaded; } ds_mj;
+#define mj_loadXML ds_mj.mj_loadXML
+#define mj_parseXML ds_mj.mj_parseXML
+#define mj_compile ds_mj.mj_compile
+#define mj_deleteSpec ds_mj.mj_deleteSpec
+#define mjs_getError ds_mj.mjs_getError
+#define mjs_findBody ds_mj.mjs_findBody
+#define mjs_findElement ds_mj.mjs_findElement
+#define mjs_asSite ds_mj.mjs_asSite
+#define mjs_addBody ds_mj.mjs_addBody
+#define mjs_addGeom ds_mj.mjs_addGeom
+#define mjs_setName ds_mj.mjs_setName
+#define mj_name2id ds_mj.mj_name2id
+#define mj_makeData ds_mj.mj_makeData
+#define mj_resetData ds_mj.mj_resetData
+#define mj_forward ds_mj.mj_forward
+#define mj_stateSize ds_mj.mj_stateSize
+#define mj_deleteData ds_mj.mj_deleteData
+#define mj_deleteModel ds_mj.mj_deleteModel
+#define mj_step ds_mj.mj_step
+#define mj_fwdPosition ds_mj.mj_fwdPosition
+#define mj_getState ds_mj.mj_getState
+#define mj_setState ds_mj.mj_setState
+#define mju_user_warning (*ds_mj.user_warning)
+#endif
+
 /* glibc 2.29 and 2.35 gave exp and hypot new symbol versions (the same results, without the old
  * error-handling wrapper); linking the old ones keeps the slave's needs at MuJoCo's own (glibc 2.27). */
 #if defined(__linux__) && defined(__x86_64__)
@@ -245,6 +279,40 @@ static SRWLOCK warning_lock = SRWLOCK_INIT;
 static pthread_mutex_t warning_lock = PTHREAD_MUTEX_INITIALIZER;
 #define LOCK() pthread_mutex_lock(&warning_lock)
 #define UNLOCK() pthread_mutex_unlock(&warning_lock)
+#endif
+
+#ifdef _WIN32
+/* Load mujoco.dll from the folder this DLL was loaded from; 0 with `why` set if it cannot be. */
+static int load_mujoco(char* why, size_t why_size) {
+  HMODULE self = NULL, library;
+  wchar_t path[4096];
+  LOCK();
+  int ok = ds_mj.loaded;
+  if (!ok && GetModuleHandleExW(GET_MODULE_HANDLE_EX_FLAG_FROM_ADDRESS | GET_MODULE_HANDLE_EX_FLAG_UNCHANGED_REFCOUNT,
+                                (LPCWSTR)(void*)&load_mujoco, &self)) {
+    DWORD n = GetModuleFileNameW(self, path, 4096 - 16);
+    while (n > 0 && path[n - 1] != L'\\' && path[n - 1] != L'/') n--;
+    wcscpy(path + n, L"mujoco.dll");
+    library = n > 0 ? LoadLibraryExW(path, NULL, LOAD_WITH_ALTERED_SEARCH_PATH) : NULL;
+    if (library) {
+      ok = 1;
+/* `name` expands to the pointer (ds_mj.name); #name stays the function's name */
+#define DS_RESOLVE(name) { FARPROC f = GetProcAddress(library, #name); memcpy(&name, &f, sizeof f); ok = ok && f != NULL; }
+      DS_MUJOCO_FUNCTIONS(DS_RESOLVE)
+      FARPROC variable = GetProcAddress(library, "mju_user_warning");
+      memcpy(&ds_mj.user_warning, &variable, sizeof variable);
+      ok = ok && variable != NULL;
+      ds_mj.loaded = ok;
+      if (!ok) snprintf(why, why_size, "the mujoco.dll beside the FMU's binary lacks a function the slave needs (another MuJoCo version?)");
+    } else {
+      snprintf(why, why_size, "cannot load mujoco.dll from the FMU's binaries/win64 folder (error %lu)", (unsigned long)GetLastError());
+    }
+  } else if (!ok) {
+    snprintf(why, why_size, "cannot find the FMU's own binary to load mujoco.dll beside it");
+  }
+  UNLOCK();
+  return ok;
+}
 #endif
 
 static void quiet_warnings_acquire(void) {
@@ -868,6 +936,13 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     free_instance(p);
     return NULL;
   }
+#ifdef _WIN32
+  if (!load_mujoco(why, sizeof why)) {
+    say(p, fmi2Fatal, ERROR_CATEGORY, "%s", why);
+    free_instance(p);
+    return NULL;
+  }
+#endif
   kinematics_of(&p->cfg, &p->kin);
   set_defaults(p);
   quiet_warnings_acquire();
