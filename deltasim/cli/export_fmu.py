@@ -27,6 +27,9 @@ def add_parser(sub) -> None:
     p.add_argument("--plant-effects-only", action="store_true",
                    help="leave the scenario's sensor, actuator and controller effects to the importing controller instead of "
                         "refusing the scenario (the FMU applies payload, disturbance and friction)")
+    p.add_argument("--win64-mujoco", type=Path, metavar="WHEEL",
+                   help="also build binaries/win64 (cross-compiled with mingw-w64) against MuJoCo's Windows wheel of the installed "
+                        "version: pip download mujoco-core==VERSION --platform win_amd64 --only-binary=:all: --no-deps")
     p.set_defaults(handler=handle)
 
 
@@ -38,7 +41,8 @@ def handle(args: argparse.Namespace) -> ExitCode:
 
     route_mujoco_warnings_to_logging()
     scenario = resolve_scenario(args.condition, args.scenario)
-    exported = export_fmu(args.out, scenario, robot_dir=args.robot, plant_effects_only=args.plant_effects_only)
+    exported = export_fmu(args.out, scenario, robot_dir=args.robot, plant_effects_only=args.plant_effects_only,
+                          win64_mujoco=args.win64_mujoco)
     m = exported.manifest
     robot = f"{m.robot['name']} ({m.robot['hash']})" if m.robot else "the built-in robot (the authors' prototype)"
     applied = Scenario.from_dict(m.scenario).describe()
@@ -51,4 +55,6 @@ def handle(args: argparse.Namespace) -> ExitCode:
     print(f"defaults:  start_position = ({start}) mm, payload_mass = {(m.scenario.get('payload') or {}).get('mass_kg', 0.0):g} kg")
     needs = ", ".join(f"{name.lower()} >= {version}" for name, version in exported.requirements.items()) or "(objdump not found)"
     print(f"needs:     Linux x86-64 with {needs} where the FMU is imported (no Python, no deltasim)")
+    if "win64" in m.notes.get("platforms", ()):
+        print("           or Windows x86-64 with the Microsoft Visual C++ 2015-2022 runtime (MuJoCo's DLL needs it)")
     return ExitCode.OK

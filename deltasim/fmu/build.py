@@ -7,7 +7,9 @@ compiler and cached): nothing but the FMU is needed where it is imported. The ar
   feedthrough; its GUID is a hash of its own content, the plant's configuration and the model
   files, so the same export gives the same GUID;
 * ``binaries/linux64/`` — ``deltasim_plant.so`` and the MuJoCo library it links (found through
-  the rpath ``$ORIGIN``);
+  the rpath ``$ORIGIN``); with ``win64_mujoco``, also ``binaries/win64/`` — ``deltasim_plant.dll``
+  cross-compiled by mingw-w64 and ``mujoco.dll`` from MuJoCo's Windows wheel (the slave loads it
+  from its own folder);
 * ``resources/model/`` — the robot's MJCF and meshes (the built-in robot, or a robot folder's files);
 * ``resources/deltasim_plant.cfg`` — what the C slave reads at instantiation: the geometry, the
   default start position and payload, the scenario's plant effects, each model file's sha256;
@@ -38,7 +40,7 @@ from xml.etree.ElementTree import Element, SubElement, indent, tostring
 from deltasim import __version__
 from deltasim.errors import ConfigError, user_file
 from deltasim.fmu.manifest import MANIFEST_FILE, MODEL_FOLDER, FmuManifest, hash_model_folder
-from deltasim.fmu.native import CompiledSlave, compiled_slave, platform_requirements
+from deltasim.fmu.native import CompiledSlave, compiled_slave, compiled_win64_slave, platform_requirements
 from deltasim.fmu.variables import MODEL_IDENTIFIER, UNITS, VARIABLES
 from deltasim.geometry import PAPER_GEOMETRY, DeltaGeometry
 from deltasim.names import VelocitySource
@@ -250,7 +252,8 @@ def _write_archive(dest: Path, entries: list[tuple[str, bytes | Path]]) -> None:
 
 
 def export_fmu(out: str | os.PathLike, scenario: Scenario = Scenario(), robot_dir: str | os.PathLike | None = None,
-               plant_effects_only: bool = False, slave: CompiledSlave | None = None) -> ExportedFmu:
+               plant_effects_only: bool = False, slave: CompiledSlave | None = None,
+               win64_mujoco: str | os.PathLike | None = None) -> ExportedFmu:
     """Write the plant (the robot, the scenario's plant-side effects) as an FMI 2.0 co-simulation FMU.
 
     Parameters
@@ -265,11 +268,15 @@ def export_fmu(out: str | os.PathLike, scenario: Scenario = Scenario(), robot_di
         Leave the scenario's controller-side effects out instead of refusing it.
     slave
         The compiled slave (default `compiled_slave`: from the cache, or compiled now).
+    win64_mujoco
+        MuJoCo's Windows wheel (``mujoco-core``, ``win_amd64``, the installed version) to add
+        ``binaries/win64`` from (`compiled_win64_slave`); None: Linux only.
 
     Raises
     ------
     ConfigError
-        If `out` is not a ``.fmu`` path, there is no C compiler, or `stage_resources` refuses.
+        If `out` is not a ``.fmu`` path, there is no C compiler (or, for win64, no mingw-w64 or
+        not the right wheel), or `stage_resources` refuses.
     FileAccessError
         If `out` cannot be written.
     """
@@ -279,6 +286,7 @@ def export_fmu(out: str | os.PathLike, scenario: Scenario = Scenario(), robot_di
     if out.is_dir():
         raise ConfigError(f"--out {out} is a folder; name the .fmu file to write")
     slave = slave or compiled_slave()
+    windows = compiled_win64_slave(win64_mujoco) if win64_mujoco is not None else None
     requirements = platform_requirements([slave.slave, slave.mujoco])
     with tempfile.TemporaryDirectory(prefix="deltasim-fmu-") as scratch:
         stage = Path(scratch)
@@ -286,7 +294,8 @@ def export_fmu(out: str | os.PathLike, scenario: Scenario = Scenario(), robot_di
         import mujoco
 
         manifest = FmuManifest(**{**manifest.__dict__, "notes": {
-            "platform": PLATFORM, "mujoco": mujoco.__version__, "compiler": slave.compiler,
+            "platforms": [PLATFORM, *(["win64"] if windows else [])], "mujoco": mujoco.__version__, "compiler": slave.compiler,
+            **({"win64_compiler": windows.compiler} if windows else {}),
             "needs": {name: f">= {version}" for name, version in requirements.items()}}})
         guid = _guid(manifest)
         model = stage / MODEL_FOLDER
@@ -294,6 +303,7 @@ def export_fmu(out: str | os.PathLike, scenario: Scenario = Scenario(), robot_di
             ("modelDescription.xml", model_description(manifest, guid)),
             (f"binaries/{PLATFORM}/{MODEL_IDENTIFIER}.so", slave.slave),
             (f"binaries/{PLATFORM}/{slave.mujoco.name}", slave.mujoco),
+            *([("binaries/win64/deltasim_plant.dll", windows.slave), ("binaries/win64/mujoco.dll", windows.mujoco)] if windows else []),
             (f"resources/{CONFIG_FILE}", _config_text(manifest, guid).encode()),
             (f"resources/{MANIFEST_FILE}", (json.dumps(manifest.to_dict(), indent=2) + "\n").encode()),
             *((f"resources/{MODEL_FOLDER}/{name}", model / name) for name in sorted(manifest.files)),

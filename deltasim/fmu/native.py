@@ -20,18 +20,24 @@ import re
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
 from deltasim.errors import ConfigError
 
-__all__ = ["SOURCE_FILES", "CompiledSlave", "cache_folder", "compiled_slave", "find_compiler", "mujoco_library", "platform_requirements"]
+__all__ = ["SOURCE_FILES", "WIN64_COMPILER", "CompiledSlave", "cache_folder", "compiled_slave", "compiled_win64_slave", "find_compiler",
+           "mujoco_library", "platform_requirements"]
 
 SOURCE_FILES = ("deltasim_plant.c", "fmi2/fmi2Functions.h", "fmi2/fmi2FunctionTypes.h", "fmi2/fmi2TypesPlatform.h")
 """The slave's source, relative to ``deltasim/fmu/native``."""
 FLAGS = ("-std=c11", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall", "-Wl,--no-undefined", "-Wl,-rpath,$ORIGIN")
+WIN64_FLAGS = ("-std=c11", "-O2", "-shared", "-Wall", "-static-libgcc")
 SLAVE_FILE = "deltasim_plant.so"
+WIN64_SLAVE_FILE = "deltasim_plant.dll"
+WIN64_COMPILER = "x86_64-w64-mingw32-gcc"
+"""mingw-w64's cross compiler (Debian: gcc-mingw-w64-x86-64); ``$CC_WIN64`` overrides it."""
 
 
 @dataclass(frozen=True)
@@ -93,6 +99,43 @@ def _compiler_version(compiler: str) -> str:
     return (proc.stdout or proc.stderr).splitlines()[0] if (proc.stdout or proc.stderr) else compiler
 
 
+def _digest(parts: list[bytes]) -> str:
+    digest = hashlib.sha256()
+    native = _native_folder()
+    for name in SOURCE_FILES:
+        digest.update(name.encode() + b"\0" + (native / name).read_bytes() + b"\0")
+    for part in parts:
+        digest.update(part + b"\0")
+    return digest.hexdigest()[:24]
+
+
+def _build_into_cache(folder: Path, file_name: str, command_for: Callable[[Path], list[str]], compiler: str,
+                      extra: dict[str, bytes] | None = None) -> Path:
+    """Compile into `folder` (a cache entry) unless it is there; the entry appears whole or not at all."""
+    target = folder / file_name
+    if target.is_file():
+        return target
+    try:
+        folder.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"cannot create the FMU cache folder {folder.parent}: {exc.strerror}") from None
+    with tempfile.TemporaryDirectory(prefix=".build-", dir=folder.parent) as scratch:
+        staged = Path(scratch) / "complete"
+        staged.mkdir()
+        proc = subprocess.run(command_for(staged / file_name), capture_output=True, text=True, timeout=300)
+        if proc.returncode != 0:
+            errors = [line for line in proc.stderr.splitlines() if "error" in line] or proc.stderr.splitlines() or ["(no output)"]
+            raise ConfigError(f"compiling the FMU's C plant with {compiler} failed: {errors[0]}")
+        for name, data in (extra or {}).items():
+            (staged / name).write_bytes(data)
+        try:
+            os.replace(staged, folder)  # atomic: a folder is there whole or not at all
+        except OSError:
+            if not target.is_file():  # not another exporter finishing first
+                raise
+    return target
+
+
 def compiled_slave(cache: Path | None = None) -> CompiledSlave:
     """The slave compiled for the installed MuJoCo: from the cache, or compiled now into it.
 
@@ -105,35 +148,59 @@ def compiled_slave(cache: Path | None = None) -> CompiledSlave:
     include, library = mujoco_library()
     version = _compiler_version(compiler)
     native = _native_folder()
-    digest = hashlib.sha256()
-    for name in SOURCE_FILES:
-        digest.update(name.encode() + b"\0" + (native / name).read_bytes() + b"\0")
-    for part in (version, library.name, hashlib.sha256(library.read_bytes()).hexdigest(), " ".join(FLAGS)):
-        digest.update(part.encode() + b"\0")
-    folder = (cache or cache_folder()) / digest.hexdigest()[:24]
-    slave = folder / SLAVE_FILE
-    if not slave.is_file():
-        try:
-            folder.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise ConfigError(f"cannot create the FMU cache folder {folder.parent}: {exc.strerror}") from None
-        with tempfile.TemporaryDirectory(prefix=".build-", dir=folder.parent) as scratch:
-            built = Path(scratch) / SLAVE_FILE
-            command = [compiler, *FLAGS, f"-I{native / 'fmi2'}", f"-I{include}", str(native / "deltasim_plant.c"), "-o", str(built),
-                       f"-L{library.parent}", f"-l:{library.name}", "-lm"]
-            proc = subprocess.run(command, capture_output=True, text=True, timeout=300)
-            if proc.returncode != 0:
-                errors = [line for line in proc.stderr.splitlines() if "error" in line] or proc.stderr.splitlines() or ["(no output)"]
-                raise ConfigError(f"compiling the FMU's C plant with {compiler} failed: {errors[0]}")
-            staged = Path(scratch) / "complete"
-            staged.mkdir()
-            shutil.move(built, staged / SLAVE_FILE)
-            try:
-                os.replace(staged, folder)  # atomic: a folder is there whole or not at all
-            except OSError:
-                if not slave.is_file():  # not another exporter finishing first
-                    raise
+    key = _digest([version.encode(), library.name.encode(), hashlib.sha256(library.read_bytes()).hexdigest().encode(),
+                   " ".join(FLAGS).encode()])
+
+    def command(output: Path) -> list[str]:
+        return [compiler, *FLAGS, f"-I{native / 'fmi2'}", f"-I{include}", str(native / "deltasim_plant.c"), "-o", str(output),
+                f"-L{library.parent}", f"-l:{library.name}", "-lm"]
+
+    slave = _build_into_cache((cache or cache_folder()) / key, SLAVE_FILE, command, compiler)
     return CompiledSlave(slave, library, version)
+
+
+def compiled_win64_slave(mujoco_wheel: str | os.PathLike, cache: Path | None = None) -> CompiledSlave:
+    """The slave cross-compiled for 64-bit Windows with mingw-w64, beside the ``mujoco.dll`` of
+    MuJoCo's Windows wheel (``mujoco-core``, ``win_amd64``, the installed MuJoCo's version).
+
+    Raises
+    ------
+    ConfigError
+        If the cross compiler is missing, the wheel is not MuJoCo's Windows wheel of the installed
+        version, or the compilation fails.
+    """
+    import zipfile
+
+    import mujoco
+
+    wheel = Path(mujoco_wheel)
+    match = re.fullmatch(r"mujoco(?:_core)?-([^-]+)-.*-win_amd64\.whl", wheel.name)
+    if not wheel.is_file() or match is None:
+        raise ConfigError(f"--win64-mujoco {wheel}: not MuJoCo's Windows wheel (get it with: pip download mujoco-core=={mujoco.__version__} "
+                          "--platform win_amd64 --only-binary=:all: --no-deps)")
+    if match.group(1) != mujoco.__version__:
+        raise ConfigError(f"--win64-mujoco {wheel.name} is MuJoCo {match.group(1)}, the installed MuJoCo is {mujoco.__version__}: "
+                          "the two platforms' binaries must be the same version")
+    try:
+        with zipfile.ZipFile(wheel) as archive:
+            dll = archive.read("mujoco/mujoco.dll")
+    except (OSError, KeyError, zipfile.BadZipFile) as exc:
+        raise ConfigError(f"--win64-mujoco {wheel}: cannot read mujoco/mujoco.dll from it ({exc})") from None
+    wanted = os.environ.get("CC_WIN64") or WIN64_COMPILER
+    compiler = shutil.which(wanted)
+    if compiler is None:
+        raise ConfigError(f"a win64 FMU binary is cross-compiled with {wanted}, which is not on the PATH: install mingw-w64 "
+                          "(Debian/Ubuntu: apt-get install gcc-mingw-w64-x86-64) or set CC_WIN64")
+    include, _ = mujoco_library()  # the installed MuJoCo's headers: the same version as the wheel's
+    version = _compiler_version(compiler)
+    native = _native_folder()
+    key = "win64-" + _digest([version.encode(), hashlib.sha256(dll).hexdigest().encode(), " ".join(WIN64_FLAGS).encode()])
+
+    def command(output: Path) -> list[str]:
+        return [compiler, *WIN64_FLAGS, f"-I{native / 'fmi2'}", f"-I{include}", str(native / "deltasim_plant.c"), "-o", str(output), "-lm"]
+
+    slave = _build_into_cache((cache or cache_folder()) / key, WIN64_SLAVE_FILE, command, compiler, extra={"mujoco.dll": dll})
+    return CompiledSlave(slave, slave.parent / "mujoco.dll", version)
 
 
 def platform_requirements(binaries: list[Path]) -> dict[str, str]:
