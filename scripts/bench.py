@@ -338,18 +338,23 @@ def _fopid(step_s: float, reference):
     return ctc
 
 
-def fmu_costs(traj: str, repeat: int, steps: int = 5000) -> dict[str, list[float]]:
-    """Seconds per 1 ms step, per round (`repeat` rounds, the measures alternated within each):
+def fmu_costs(traj: str, repeat: int, blocks: int = 10, block: int = 500) -> dict[str, list[float]]:
+    """Seconds per 1 ms step, one value per round (`repeat` rounds of `blocks` blocks of `block`
+    steps; within a block the measures run one after the other, so that the load of a shared
+    machine weighs on all of them alike):
 
-    * ``raw``: `raw_physics` (a Python loop of mj_step, held by the static torque near home);
-    * ``do_step``: the FMU through FMPy, ``doStep`` alone with the same torque held (the FMU put
-      back at its saved start state every 500 steps, outside the timing, as `raw_physics` does);
+    * ``raw``: a Python loop of mj_step on `DeltaPlant`'s model, held by its static torque near home
+      (as `raw_physics`; put back at home before each block, outside the timing);
+    * ``do_step``: the FMU through FMPy, ``doStep`` alone with the same torque held (put back at
+      its saved start state before each block, outside the timing);
     * ``exchange``: ``getReal`` of the joint state, ``setReal`` of the torques, ``doStep``;
     * ``exchange_ctypes``: the same three calls into the library FMPy loaded, through ctypes with
       the arrays built once (as a C host calls an FMU: without FMPy's per-call wrapping);
     * ``direct_fopid`` and ``fmpy_fopid``: the host-side FOPID loop over `traj` driving
-      `DeltaPlant.step`, and driving the FMU through FMPy.
+      `DeltaPlant.step`, and driving the FMU through FMPy (once per round).
     """
+    import ctypes
+
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave
 
@@ -359,8 +364,10 @@ def fmu_costs(traj: str, repeat: int, steps: int = 5000) -> dict[str, list[float
     from deltasim.trajectory import joint_reference, named_trajectory
 
     rounds: dict[str, list[float]] = {k: [] for k in ("raw", "do_step", "exchange", "exchange_ctypes", "direct_fopid", "fmpy_fopid")}
-    hold = DeltaPlant().holding_torque_nm(np.array([0.0, 0.0, 0.36])).tolist()
-    reference = joint_reference(named_trajectory(traj), DeltaPlant().kinematics, dt_s=0.001)
+    plant = DeltaPlant()
+    hold_array = plant.holding_torque_nm(np.array([0.0, 0.0, 0.36]))
+    hold = hold_array.tolist()
+    reference = joint_reference(named_trajectory(traj), plant.kinematics, dt_s=0.001)
     n, start = len(reference), reference.position_m[0]
     t_s = reference.t_s.tolist()
     with tempfile.TemporaryDirectory() as tmp:
@@ -381,62 +388,65 @@ def fmu_costs(traj: str, repeat: int, steps: int = 5000) -> dict[str, list[float
             fmu.exitInitializationMode()
             return fmu
 
-        def held(exchange: bool, raw_ctypes: bool = False) -> float:
-            import ctypes
-
-            fmu = instance()
-            fmu.setReal(inputs, hold)
-            saved = fmu.getFMUState()
-            elapsed, done = 0.0, 0
-            get_real, set_real, do_step = fmu.getReal, fmu.setReal, fmu.doStep
-            c_get, c_set, c_step = fmu.dll.fmi2GetReal, fmu.dll.fmi2SetReal, fmu.dll.fmi2DoStep
-            c_step.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int]
-            c_out, c_in = (ctypes.c_uint * 6)(*outputs), (ctypes.c_uint * 3)(*inputs)
-            c_values, c_torque, component = (ctypes.c_double * 6)(), (ctypes.c_double * 3)(*hold), fmu.component
-            while done < steps:
+        fmu = instance()
+        fmu.setReal(inputs, hold)
+        saved = fmu.getFMUState()
+        get_real, set_real, do_step = fmu.getReal, fmu.setReal, fmu.doStep
+        c_get, c_set, c_step = fmu.dll.fmi2GetReal, fmu.dll.fmi2SetReal, fmu.dll.fmi2DoStep
+        c_step.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int]
+        c_out, c_in = (ctypes.c_uint * 6)(*outputs), (ctypes.c_uint * 3)(*inputs)
+        c_values, c_torque, component = (ctypes.c_double * 6)(), (ctypes.c_double * 3)(*hold), fmu.component
+        m, d = plant.model, plant.data
+        steps = range(block)
+        for _ in range(repeat):
+            spent = dict.fromkeys(("raw", "do_step", "exchange", "exchange_ctypes"), 0.0)
+            for _ in range(blocks):
+                plant.reset()
+                d.ctrl[:] = hold_array
+                t0 = time.perf_counter()
+                for _ in steps:
+                    mujoco.mj_step(m, d)
+                spent["raw"] += time.perf_counter() - t0
                 fmu.setFMUState(saved)
                 t0 = time.perf_counter()
-                if raw_ctypes:
-                    for k in range(500):
-                        c_get(component, c_out, 6, c_values)
-                        c_set(component, c_in, 3, c_torque)
-                        if c_step(component, k * 0.001, 0.001, 1):
-                            raise RuntimeError("the FMU refused a step")
-                elif exchange:
-                    for k in range(500):
-                        get_real(outputs)
-                        set_real(inputs, hold)
-                        do_step(k * 0.001, 0.001)
-                else:
-                    for k in range(500):
-                        do_step(k * 0.001, 0.001)
-                elapsed += time.perf_counter() - t0
-                done += 500
-            fmu.freeFMUState(saved)
-            fmu.terminate()
-            fmu.freeInstance()
-            return elapsed / done
-
-        for _ in range(repeat):
-            rounds["raw"].append(raw_physics(0.0, steps))
-            rounds["do_step"].append(held(exchange=False))
-            rounds["exchange"].append(held(exchange=True))
-            rounds["exchange_ctypes"].append(held(exchange=True, raw_ctypes=True))
-            plant, ctc = DeltaPlant(), _fopid(0.001, reference)
-            plant.reset(start)
+                for k in steps:
+                    do_step(k * 0.001, 0.001)
+                spent["do_step"] += time.perf_counter() - t0
+                fmu.setFMUState(saved)
+                t0 = time.perf_counter()
+                for k in steps:
+                    get_real(outputs)
+                    set_real(inputs, hold)
+                    do_step(k * 0.001, 0.001)
+                spent["exchange"] += time.perf_counter() - t0
+                fmu.setFMUState(saved)
+                t0 = time.perf_counter()
+                for k in steps:
+                    c_get(component, c_out, 6, c_values)
+                    c_set(component, c_in, 3, c_torque)
+                    if c_step(component, k * 0.001, 0.001, 1):
+                        raise RuntimeError("the FMU refused a step")
+                spent["exchange_ctypes"] += time.perf_counter() - t0
+            for key, value in spent.items():
+                rounds[key].append(value / (blocks * block))
+            direct, ctc = DeltaPlant(), _fopid(0.001, reference)
+            direct.reset(start)
             t0 = time.perf_counter()
             for k in range(n):
-                plant.step(ctc.torque_at(k, plant.alpha_view, plant.alpha_dot_view))
+                direct.step(ctc.torque_at(k, direct.alpha_view, direct.alpha_dot_view))
             rounds["direct_fopid"].append((time.perf_counter() - t0) / n)
-            fmu, ctc = instance((start * 1e3).tolist()), _fopid(0.001, reference)
+            loop, ctc = instance((start * 1e3).tolist()), _fopid(0.001, reference)
             t0 = time.perf_counter()
             for k in range(n):
-                y = np.array(fmu.getReal(outputs))
-                fmu.setReal(inputs, ctc.torque_at(k, y[:3], y[3:]).tolist())
-                fmu.doStep(currentCommunicationPoint=t_s[k], communicationStepSize=0.001)
+                y = np.array(loop.getReal(outputs))
+                loop.setReal(inputs, ctc.torque_at(k, y[:3], y[3:]).tolist())
+                loop.doStep(currentCommunicationPoint=t_s[k], communicationStepSize=0.001)
             rounds["fmpy_fopid"].append((time.perf_counter() - t0) / n)
-            fmu.terminate()
-            fmu.freeInstance()
+            loop.terminate()
+            loop.freeInstance()
+        fmu.freeFMUState(saved)
+        fmu.terminate()
+        fmu.freeInstance()
     return rounds
 
 
@@ -454,8 +464,8 @@ def fmu_section(traj: str, repeat: int) -> None:
     except ConfigError as exc:
         print(f"\n9. the FMU: skipped ({exc})")
         return
-    print(f"\n9. the plant as a native FMU through FMPy, per 1 ms communication step ({repeat} alternated rounds: best, range; "
-          "ratios per round against that round's raw mj_step)")
+    print(f"\n9. the plant as a native FMU through FMPy, per 1 ms communication step ({repeat} rounds of 10 x 500 steps, the measures "
+          "alternated per block: best round, range; ratios per round against that round's raw mj_step)")
     raw = rounds["raw"]
     label = {"raw": "raw mj_step (Python loop)", "do_step": "FMPy doStep alone", "exchange": "FMPy getReal + setReal + doStep", "exchange_ctypes": "the same, ctypes calls (no FMPy wrapping)",
              "direct_fopid": f"{traj} FOPID on the host, DeltaPlant.step", "fmpy_fopid": f"{traj} FOPID on the host, through FMPy"}
