@@ -735,3 +735,10 @@ def test_performance_indexes_of_a_held_home_are_small(nominal_fmu):
     indexes = performance_indexes(home_mm, seen_arr[:, 6:9], alpha0, seen_arr[:, 0:3], np.zeros((n, 3)), seen_arr[:, 3:6],
                                   np.tile(law["hold"], (n, 1)))
     assert max(indexes["rmse_position"].values()) < 0.05  # mm
+
+
+def test_a_resource_location_with_spaces_and_percent_signs_is_found(nominal_fmu, tmp_path):
+    unzipped = Path(extract(str(nominal_fmu), unzipdir=str(tmp_path / "my models 100% ünïcode")))
+    plant = Instance(nominal_fmu, unzip_dir=unzipped).start()  # FMPy passes a percent-encoded file URI
+    assert plant.step([1.9, 1.9, 1.9]) == 0 and plant.errors() == []
+    plant.close()

@@ -235,6 +235,7 @@ typedef struct {
 typedef struct { size_t size; StateHeader* data; } SavedState;
 
 /* -- messages ---------------------------------------------------------------------------------- */
+/* A message to the importer's logger: errors always, warnings only with logging on. */
 static void say(Plant* p, fmi2Status status, const char* category, const char* format, ...) {
   if (!p || !p->cb.logger) return;
   if (!p->logging_on && status < fmi2Error) return;
@@ -250,8 +251,7 @@ static void say(Plant* p, fmi2Status status, const char* category, const char* f
     if (text[i] == '%') escaped[j++] = '%';
   }
   escaped[j] = 0;
-  if (p->logging_on || status >= fmi2Error)
-    p->cb.logger(p->cb.componentEnvironment, p->name ? p->name : "deltasim_plant", status, category, escaped);
+  p->cb.logger(p->cb.componentEnvironment, p->name ? p->name : "deltasim_plant", status, category, escaped);
 }
 
 #define ERROR_CATEGORY "logStatusError"
