@@ -175,7 +175,7 @@ def stage_resources(target: str | os.PathLike, scenario: Scenario = Scenario(), 
 def _check_plant(model: Path, geometry: DeltaGeometry, scenario: Scenario, start_mm: tuple[float, float, float]) -> None:
     import numpy as np
 
-    from deltasim.simulate import plant_for
+    from deltasim.plant import plant_for
 
     try:
         plant_for(scenario, geometry, model_dir=model).reset(np.array(start_mm) / 1e3)
