@@ -23,10 +23,11 @@ Prints:
    against that loop step, and with a zero residual on the built-in FOPID against the loop step
    of ``simulate`` with the FOPID (aim <= 2x). Each pair is measured alternately, best kept.
    Needs the rl extra (skipped without gymnasium);
-9. the plant as an FMU (``deltasim export-fmu``, the ``[fmi]`` extra): the same host-side FOPID loop
-   over --traj driving `DeltaPlant.step` directly, the FMU's runtime without FMI, and the FMU
-   through FMPy (getReal, setReal, doStep: host -> FMU -> host), per communication step of 1 ms
-   and of 5 ms; skipped without pythonfmu and FMPy (--no-fmu skips it too);
+9. the plant as a native FMU (``deltasim export-fmu``; FMPy from the ``[fmi]`` extra): a 1 ms
+   communication step through FMPy (doStep alone, and getReal + setReal + doStep) against raw
+   mj_step of the same model, measured alternately in the same run (aim <= 1.3x); and the
+   host-side FOPID loop over --traj through FMPy against the same loop on `DeltaPlant.step`;
+   skipped without FMPy or a C compiler (--no-fmu skips it, --only-fmu runs only it);
 10. with --dask: the overhead of Dask distributed (a LocalCluster, `deltasim.executors.DaskExecutor`)
     against a bare process pool (`ProcessExecutor`) with the same number of worker processes, on
     the same campaign tasks (T1 x FOPID/IOPID x --dask-samples samples in chunks of
@@ -38,7 +39,7 @@ Prints:
     subscribed to every channel), per control step against raw mj_step measured before and after,
     alternated --live-repeat times (needs the live extra).
 
-Usage: python scripts/bench.py [--traj T1] [--ctrl fopid] [--repeat 3] [--process-repeat 5] [--batch] [--jobs 2] [--env-repeat 5] [--no-fmu]
+Usage: python scripts/bench.py [--traj T1] [--ctrl fopid] [--repeat 3] [--process-repeat 5] [--batch] [--jobs 2] [--env-repeat 5] [--no-fmu] [--only-fmu]
                                [--dask] [--dask-samples 16] [--dask-chunk 4] [--dask-repeat 3] [--only-dask] [--campaign]
                                [--live] [--only-live] [--live-repeat 3]
 """
@@ -342,72 +343,143 @@ def _fopid(step_s: float, reference):
     return ctc
 
 
-def fmu_costs(traj: str, repeat: int) -> dict[tuple[str, float], float]:
-    """Best seconds per communication step of a host-side FOPID loop over `traj`, by (plant, step):
-    ``direct`` (`DeltaPlant.step`), ``runtime`` (the FMU's `FmuPlant.advance`, no FMI) and ``fmpy``
-    (FMPy's getReal, setReal, doStep on the exported FMU), for 1 ms and 5 ms steps."""
+def fmu_costs(traj: str, repeat: int, blocks: int = 10, block: int = 500) -> dict[str, list[float]]:
+    """Seconds per 1 ms step, one value per round (`repeat` rounds of `blocks` blocks of `block`
+    steps; within a block the measures run one after the other, so that the load of a shared
+    machine weighs on all of them alike):
+
+    * ``raw``: a Python loop of mj_step on `DeltaPlant`'s model, held by its static torque near home
+      (as `raw_physics`; put back at home before each block, outside the timing);
+    * ``do_step``: the FMU through FMPy, ``doStep`` alone with the same torque held (put back at
+      its saved start state before each block, outside the timing);
+    * ``exchange``: ``getReal`` of the joint state, ``setReal`` of the torques, ``doStep``;
+    * ``exchange_ctypes``: the same three calls into the library FMPy loaded, through ctypes with
+      the arrays built once (as a C host calls an FMU: without FMPy's per-call wrapping);
+    * ``direct_fopid`` and ``fmpy_fopid``: the host-side FOPID loop over `traj` driving
+      `DeltaPlant.step`, and driving the FMU through FMPy (once per round).
+    """
+    import ctypes
+
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave
 
-    from deltasim.fmu.build import export_fmu, stage_resources
-    from deltasim.fmu.runtime import FmuPlant, PlantParameters
+    from deltasim.fmu.build import export_fmu
     from deltasim.fmu.variables import ALPHA, ALPHA_DOT, TORQUE
     from deltasim.plant import DeltaPlant
     from deltasim.trajectory import joint_reference, named_trajectory
 
-    best: dict[tuple[str, float], float] = {}
+    rounds: dict[str, list[float]] = {k: [] for k in ("raw", "do_step", "exchange", "exchange_ctypes", "direct_fopid", "fmpy_fopid")}
+    plant = DeltaPlant()
+    hold_array = plant.holding_torque_nm(np.array([0.0, 0.0, 0.36]))
+    hold = hold_array.tolist()
+    reference = joint_reference(named_trajectory(traj), plant.kinematics, dt_s=0.001)
+    n, start = len(reference), reference.position_m[0]
+    t_s = reference.t_s.tolist()
     with tempfile.TemporaryDirectory() as tmp:
         fmu_path = export_fmu(Path(tmp) / "delta.fmu").path
         description = read_model_description(str(fmu_path))
         vr = {v.name: v.valueReference for v in description.modelVariables}
         unzipped = extract(str(fmu_path), unzipdir=str(Path(tmp) / "unzipped"))
-        resources = Path(tmp) / "resources"
-        resources.mkdir()
-        manifest = stage_resources(resources)
         outputs, inputs = [vr[n] for n in (*ALPHA, *ALPHA_DOT)], [vr[n] for n in TORQUE]
-        for step_s in (0.001, 0.005):
-            reference = joint_reference(named_trajectory(traj), DeltaPlant().kinematics, dt_s=step_s)
-            n, start = len(reference), reference.position_m[0]
-            for _ in range(repeat):
-                plant, ctc = DeltaPlant(), _fopid(step_s, reference)
-                plant.reset(start)
-                substeps = range(round(step_s / 0.001))
-                t0 = time.perf_counter()
-                for k in range(n):
-                    torque = ctc.torque_at(k, plant.alpha_view, plant.alpha_dot_view)
-                    for _ in substeps:
-                        plant.step(torque)
-                elapsed = time.perf_counter() - t0
-                best[("direct", step_s)] = min(best.get(("direct", step_s), math.inf), elapsed / n)
 
-                runtime, ctc = FmuPlant(resources, manifest, PlantParameters(tuple(start * 1e3), 0.0)), _fopid(step_s, reference)
-                t0 = time.perf_counter()
-                for k in range(n):
-                    runtime.torque_nm[:] = ctc.torque_at(k, runtime.alpha_rad, runtime.alpha_dot_rad_s)
-                    runtime.advance(runtime.time_s, step_s)
-                elapsed = time.perf_counter() - t0
-                best[("runtime", step_s)] = min(best.get(("runtime", step_s), math.inf), elapsed / n)
+        def instance(start_mm: list[float] | None = None) -> FMU2Slave:
+            fmu = FMU2Slave(guid=description.guid, unzipDirectory=unzipped, modelIdentifier=description.coSimulation.modelIdentifier,
+                            instanceName="bench")
+            fmu.instantiate()
+            fmu.setupExperiment(startTime=0.0)
+            fmu.enterInitializationMode()
+            if start_mm is not None:
+                fmu.setReal([vr[f"start_position[{i}]"] for i in (1, 2, 3)], start_mm)
+            fmu.exitInitializationMode()
+            return fmu
 
-                fmu = FMU2Slave(guid=description.guid, unzipDirectory=unzipped, modelIdentifier=description.coSimulation.modelIdentifier,
-                                instanceName="bench")
-                fmu.instantiate()
-                fmu.setupExperiment(startTime=0.0)
-                fmu.enterInitializationMode()
-                fmu.setReal([vr[f"start_position[{i}]"] for i in (1, 2, 3)], (start * 1e3).tolist())
-                fmu.exitInitializationMode()
-                ctc = _fopid(step_s, reference)
-                t_s = reference.t_s.tolist()
+        fmu = instance()
+        fmu.setReal(inputs, hold)
+        saved = fmu.getFMUState()
+        get_real, set_real, do_step = fmu.getReal, fmu.setReal, fmu.doStep
+        c_get, c_set, c_step = fmu.dll.fmi2GetReal, fmu.dll.fmi2SetReal, fmu.dll.fmi2DoStep
+        c_step.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int]
+        c_out, c_in = (ctypes.c_uint * 6)(*outputs), (ctypes.c_uint * 3)(*inputs)
+        c_values, c_torque, component = (ctypes.c_double * 6)(), (ctypes.c_double * 3)(*hold), fmu.component
+        m, d = plant.model, plant.data
+        steps = range(block)
+        for _ in range(repeat):
+            spent = dict.fromkeys(("raw", "do_step", "exchange", "exchange_ctypes"), 0.0)
+            for _ in range(blocks):
+                plant.reset()
+                d.ctrl[:] = hold_array
                 t0 = time.perf_counter()
-                for k in range(n):
-                    y = np.array(fmu.getReal(outputs))
-                    fmu.setReal(inputs, ctc.torque_at(k, y[:3], y[3:]).tolist())
-                    fmu.doStep(currentCommunicationPoint=t_s[k], communicationStepSize=step_s)
-                elapsed = time.perf_counter() - t0
-                fmu.terminate()
-                fmu.freeInstance()
-                fmu.freeLibrary()  # while Python runs (docs/fmu.md)
-                best[("fmpy", step_s)] = min(best.get(("fmpy", step_s), math.inf), elapsed / n)
-    return best
+                for _ in steps:
+                    mujoco.mj_step(m, d)
+                spent["raw"] += time.perf_counter() - t0
+                fmu.setFMUState(saved)
+                t0 = time.perf_counter()
+                for k in steps:
+                    do_step(k * 0.001, 0.001)
+                spent["do_step"] += time.perf_counter() - t0
+                fmu.setFMUState(saved)
+                t0 = time.perf_counter()
+                for k in steps:
+                    get_real(outputs)
+                    set_real(inputs, hold)
+                    do_step(k * 0.001, 0.001)
+                spent["exchange"] += time.perf_counter() - t0
+                fmu.setFMUState(saved)
+                t0 = time.perf_counter()
+                for k in steps:
+                    c_get(component, c_out, 6, c_values)
+                    c_set(component, c_in, 3, c_torque)
+                    if c_step(component, k * 0.001, 0.001, 1):
+                        raise RuntimeError("the FMU refused a step")
+                spent["exchange_ctypes"] += time.perf_counter() - t0
+            for key, value in spent.items():
+                rounds[key].append(value / (blocks * block))
+            direct, ctc = DeltaPlant(), _fopid(0.001, reference)
+            direct.reset(start)
+            t0 = time.perf_counter()
+            for k in range(n):
+                direct.step(ctc.torque_at(k, direct.alpha_view, direct.alpha_dot_view))
+            rounds["direct_fopid"].append((time.perf_counter() - t0) / n)
+            loop, ctc = instance((start * 1e3).tolist()), _fopid(0.001, reference)
+            t0 = time.perf_counter()
+            for k in range(n):
+                y = np.array(loop.getReal(outputs))
+                loop.setReal(inputs, ctc.torque_at(k, y[:3], y[3:]).tolist())
+                loop.doStep(currentCommunicationPoint=t_s[k], communicationStepSize=0.001)
+            rounds["fmpy_fopid"].append((time.perf_counter() - t0) / n)
+            loop.terminate()
+            loop.freeInstance()
+        fmu.freeFMUState(saved)
+        fmu.terminate()
+        fmu.freeInstance()
+    return rounds
+
+
+def fmu_section(traj: str, repeat: int) -> None:
+    """Print section 9: the native FMU's 1 ms step through FMPy against raw mj_step, same run."""
+    try:
+        import fmpy  # noqa: F401
+    except ImportError:
+        print("\n9. the FMU: skipped (pip install 'deltasim[fmi]')")
+        return
+    from deltasim.errors import ConfigError
+
+    try:
+        rounds = fmu_costs(traj, repeat)
+    except ConfigError as exc:
+        print(f"\n9. the FMU: skipped ({exc})")
+        return
+    print(f"\n9. the plant as a native FMU through FMPy, per 1 ms communication step ({repeat} rounds of 10 x 500 steps, the measures "
+          "alternated per block: best round, range; ratios per round against that round's raw mj_step)")
+    raw = rounds["raw"]
+    label = {"raw": "raw mj_step (Python loop)", "do_step": "FMPy doStep alone", "exchange": "FMPy getReal + setReal + doStep", "exchange_ctypes": "the same, ctypes calls (no FMPy wrapping)",
+             "direct_fopid": f"{traj} FOPID on the host, DeltaPlant.step", "fmpy_fopid": f"{traj} FOPID on the host, through FMPy"}
+    for key, values in rounds.items():
+        ratios = [v / r for v, r in zip(values, raw)]
+        print(f"   {label[key]:<40} {min(values) * 1e6:6.1f} us ({min(values) * 1e6:.1f}-{max(values) * 1e6:.1f}); "
+              f"{min(ratios):4.2f}-{max(ratios):4.2f}x raw" + ("  (aim <= 1.3x)" if key == "exchange" else ""))
+    fopid = [f / d for f, d in zip(rounds["fmpy_fopid"], rounds["direct_fopid"])]
+    print(f"   the FOPID loop through FMPy costs {min(fopid):4.2f}-{max(fopid):4.2f}x the same loop on DeltaPlant.step")
 
 
 # -- 11. the 1000-sample x 2-controller T1 campaign -----------------------------------------------------
@@ -630,6 +702,7 @@ def main() -> None:
     parser.add_argument("--no-fmu", action="store_true", help="skip section 9 (the FMU)")
     parser.add_argument("--dask", action="store_true", help="also measure Dask's overhead against a process pool (section 10)")
     parser.add_argument("--campaign", action="store_true", help="also run the 1000-sample x 2-controller T1 campaign (section 11, ~5 min)")
+    parser.add_argument("--only-fmu", action="store_true", help="only section 9")
     parser.add_argument("--only-dask", action="store_true", help="only section 10")
     parser.add_argument("--only-campaign", action="store_true", help="only section 11")
     parser.add_argument("--dask-samples", type=int, default=16, help="samples of the section-10 campaign (x 2 controllers)")
@@ -641,6 +714,9 @@ def main() -> None:
     args = parser.parse_args()
     if args.only_live:
         live_section(args.traj, args.ctrl, max(1, args.live_repeat))
+        return
+    if args.only_fmu:
+        fmu_section(args.traj, args.repeat)
         return
     if args.only_dask:
         print_dask_overhead(args.jobs, args.dask_samples, args.dask_chunk, args.dask_repeat)
@@ -694,22 +770,7 @@ def main() -> None:
     user_controller_and_env(max(1, args.env_repeat))
 
     if not args.no_fmu:
-        try:
-            import fmpy  # noqa: F401
-            import pythonfmu  # noqa: F401
-        except ImportError:
-            print("\n9. the FMU: skipped (pip install 'deltasim[fmi]')")
-        else:
-            costs = fmu_costs(args.traj, args.repeat)
-            print(f"\n9. the plant as an FMU, {args.traj} with the FOPID on the host side (best of {args.repeat}; per communication step)")
-            for step_s in (0.001, 0.005):
-                direct, runtime, through = costs[("direct", step_s)], costs[("runtime", step_s)], costs[("fmpy", step_s)]
-                physics_s = physics * round(step_s / 0.001)
-                print(f"   {step_s * 1e3:g} ms step: DeltaPlant.step loop {direct * 1e6:6.1f} us ({direct / physics_s:4.2f}x physics); "
-                      f"FMU runtime, no FMI {runtime * 1e6:6.1f} us ({runtime / physics_s:4.2f}x); "
-                      f"FMPy -> FMU -> FMPy {through * 1e6:6.1f} us ({through / physics_s:4.2f}x physics, "
-                      f"{through / direct:4.2f}x the direct loop, +{(through - direct) * 1e6:5.1f} us)")
-
+        fmu_section(args.traj, args.repeat)
 
     if args.batch:
         with tempfile.TemporaryDirectory() as tmp:
