@@ -46,7 +46,7 @@ from deltasim.robot import RobotFolder
 from deltasim.runfiles import RunFiles, check_replaceable, record_failure, run_settings, simulate_into
 from deltasim.scenarios import PRESETS, Scenario
 from deltasim.simulate import CONTROL_PERIOD_S, RunConfig, ctc_parameters, simulate
-from deltasim.trajectory import TrajectorySpec
+from deltasim.trajectory import Motion
 
 __all__ = [
     "RESULTS_COLUMNS",
@@ -154,7 +154,7 @@ def _unique(values: Iterable) -> list:
 
 
 def batch_configs(
-    trajectories: Sequence[TrajectorySpec],
+    trajectories: Sequence[Motion],
     controllers: Sequence[str] = Controller.values(),
     scenarios: Sequence[Scenario] = tuple(PRESETS.values()),
     seed: int = 0,

@@ -217,6 +217,20 @@ class DeltaKinematics:
         _, b, _ = self._a_b(p, np.asarray(alpha_rad, float))
         return np.abs(b) / (self._la * self._lb)
 
+    def rod_angles_rad(self, position_m, alpha_rad=None) -> np.ndarray:
+        """Angle (rad) between each chain's rods and its arm's z axis, shape (..., 3): what the rod
+        ball joints' cone (`DeltaGeometry.ball_cone_deg`) limits.
+
+        The rods of chain i are parallel to p − C_i(α_i) (eq. 10), the arm's z axis is
+        (−sin α_i cos φ_i, −sin α_i sin φ_i, cos α_i) in Σ.
+        """
+        p = np.asarray(position_m, float)
+        alpha = self.inverse(p, check=False) if alpha_rad is None else np.asarray(alpha_rad, float)
+        rod = p[..., None, :] - self.sphere_centres(alpha)
+        s, c = np.sin(alpha), np.cos(alpha)
+        along_z = -s * (rod[..., 0] * self._cos_phi + rod[..., 1] * self._sin_phi) + c * rod[..., 2]
+        return np.arccos(np.clip(along_z / np.linalg.norm(rod, axis=-1), -1.0, 1.0))
+
     def condition_number(self, position_m, alpha_rad=None) -> np.ndarray:
         """2-norm condition number of J at p (computed from IK if α is not given)."""
         if alpha_rad is None:

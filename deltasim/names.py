@@ -24,6 +24,7 @@ __all__ = [
     "DynamicModel",
     "GainsPreset",
     "IdentificationMethod",
+    "Interpolation",
     "NameEnum",
     "ParametersPreset",
     "TrajectoryName",
@@ -133,3 +134,14 @@ class TrajectoryName(NameEnum):
     T1 = "T1"
     T2 = "T2"
     T3 = "T3"
+
+
+class Interpolation(NameEnum):
+    """How a sampled trajectory is interpolated between its samples (`deltasim.sampled`)."""
+
+    CUBIC = "cubic"
+    """SciPy's `CubicSpline` (not-a-knot ends): C² everywhere, the default."""
+    AKIMA = "akima"
+    """SciPy's `Akima1DInterpolator`: C¹, no overshoot at steps or corners."""
+    LINEAR = "linear"
+    """Straight lines: velocity constant between samples, acceleration zero (jumps at the samples)."""

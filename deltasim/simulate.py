@@ -59,7 +59,7 @@ from deltasim.runfiles import write_failed_metrics as write_failed_metrics  # mo
 from deltasim.runfiles import write_metrics as write_metrics
 from deltasim.runlog import ForkedRunLog, RunLog, can_fork, open_run_log
 from deltasim.scenarios import Scenario
-from deltasim.trajectory import JointReference, TrajectorySpec, joint_reference
+from deltasim.trajectory import JointReference, Motion, joint_reference
 
 CONTROL_PERIOD_S = 0.001
 """1 kHz, the paper's control rate."""
@@ -80,7 +80,8 @@ _SCREEN_CLOSURE_M2 = (0.5 * LOOP_CLOSURE_LIMIT_M) ** 2  # the sum over loops bou
 class RunConfig:
     """Everything that defines one closed-loop run (all of it goes into the log's metadata)."""
 
-    trajectory: TrajectorySpec
+    trajectory: Motion
+    """A planned `TrajectorySpec` or a sampled `deltasim.sampled.SampledTrajectory` (`deltasim.motion`)."""
     controller: str = Controller.FOPID.value
     """A built-in controller (``fopid``, ``iopid``: computed torque with that outer loop) or a
     plug-in spec ``FILE.py:NAME`` / ``package.module:NAME`` (`deltasim.control.plugins`)."""

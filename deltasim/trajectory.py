@@ -35,7 +35,7 @@ import math
 import numbers
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import cast
+from typing import Protocol, cast, runtime_checkable
 
 import numpy as np
 
@@ -209,6 +209,10 @@ class TrajectorySpec:
             "dwell_s": list(cast(tuple, self.dwell_s)),  # a tuple once __post_init__ has run
             "start_time_s": self.start_time_s,
         }
+
+    def joint_reference(self, kinematics: DeltaKinematics, dt_s: float = 0.001, duration_s: float | None = None) -> JointReference:
+        """The loop's reference along this plan (`joint_reference`): the `Motion` interface."""
+        return joint_reference(self, kinematics, dt_s, duration_s)
 
 
 # -- the 6-1-6 profile ----------------------------------------------------------------------------
@@ -496,14 +500,33 @@ class JointReference:
         return len(self.t_s)
 
 
+@runtime_checkable
+class Motion(Protocol):
+    """What the loop and a run's identity need of a motion, planned (`TrajectorySpec`) or sampled
+    (`deltasim.sampled.SampledTrajectory`): a name, an end, its identity as data, and the joint
+    reference at the loop's rate."""
+
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def duration_s(self) -> float: ...
+
+    def to_dict(self) -> dict: ...
+
+    def joint_reference(self, kinematics: DeltaKinematics, dt_s: float = 0.001, duration_s: float | None = None) -> JointReference: ...
+
+
 def joint_reference(
-    spec: TrajectorySpec,
+    spec: Motion,
     kinematics: DeltaKinematics,
     dt_s: float = 0.001,
     duration_s: float | None = None,
 ) -> JointReference:
     """Sample `spec` every `dt_s` from t = 0 to `duration_s` (default: the trajectory's end) in
     Cartesian and joint space, after checking it against the workspace (`validate`).
+
+    Any other `Motion` (a sampled trajectory) samples itself (its ``joint_reference``).
 
     The grid is t_k = k·dt_s, k = 0..ceil(duration_s/dt_s); past the trajectory's end the final
     pose is held at rest.
@@ -513,6 +536,8 @@ def joint_reference(
     TrajectoryError
         If the trajectory leaves the workspace, or dt_s / duration_s are not positive.
     """
+    if not isinstance(spec, TrajectorySpec):
+        return spec.joint_reference(kinematics, dt_s, duration_s)
     if not (_is_number(dt_s) and dt_s > 0):
         raise TrajectoryError(f"dt_s must be a positive number, got {dt_s!r}")
     if duration_s is None:

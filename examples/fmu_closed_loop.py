@@ -41,7 +41,8 @@ from deltasim.dynamics import load_parameters
 from deltasim.geometry import PAPER_GEOMETRY
 from deltasim.kinematics import DeltaKinematics
 from deltasim.metrics import format_table, performance_indexes
-from deltasim.trajectory import joint_reference, resolve_trajectory
+from deltasim.motion import resolve_motion
+from deltasim.trajectory import joint_reference
 
 ALPHA = ["alpha[1]", "alpha[2]", "alpha[3]"]
 ALPHA_DOT = ["alpha_dot[1]", "alpha_dot[2]", "alpha_dot[3]"]
@@ -87,7 +88,7 @@ def closed_loop(fmu_path: str, trajectory: str = "T1", step_s: float = 0.001, lo
     payload parameter (None: the FMU's default).
     """
     kinematics = DeltaKinematics(PAPER_GEOMETRY)
-    reference = joint_reference(resolve_trajectory(trajectory, kinematics), kinematics, dt_s=step_s)
+    reference = joint_reference(resolve_motion(trajectory, kinematics), kinematics, dt_s=step_s)
     controller = ComputedTorque(make_controller("fopid", load_gains("fopid"), dt_s=step_s, derivative_input="rate"),
                                 load_parameters("authors"), PAPER_GEOMETRY)
     controller.prepare(reference)
@@ -138,7 +139,7 @@ def closed_loop(fmu_path: str, trajectory: str = "T1", step_s: float = 0.001, lo
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("fmu", help="an FMU written by deltasim export-fmu")
-    parser.add_argument("--traj", default="T1", help="T1, T2, T3 or a trajectory JSON file (default %(default)s)")
+    parser.add_argument("--traj", default="T1", help="T1, T2, T3, a waypoint JSON file or a sampled trajectory (CSV, JSON, NPZ) (default %(default)s)")
     parser.add_argument("--step-ms", type=float, default=1.0, help="communication step = control period, a whole number of ms (default %(default)g)")
     parser.add_argument("--log", default="", help="ask the FMU to write its MCAP log here")
     args = parser.parse_args(argv)

@@ -6,7 +6,8 @@ A spec has three tables (``examples/campaigns/paper_claims.toml`` is a commented
     name = "paper_claims"            # optional: the file's stem
     samples = 200                    # required, >= 1
     seed = 2018                      # optional: 0
-    trajectories = ["T1"]            # required: T1-T3 or trajectory JSON files (relative to the spec)
+    trajectories = ["T1"]            # required: T1-T3, waypoint JSON files or sampled CSV/JSON/NPZ files (relative to the spec)
+    allow_stops = false              # optional: run motions whose path reaches a mechanical stop
     controllers = ["fopid", "iopid"] # optional: fopid, iopid; built-ins or FILE.py:NAME / package.module:NAME
     controller_args = {}             # optional: keyword arguments of every plug-in controller
     gains = "paper"                  # optional: a preset or a gains JSON file
@@ -50,12 +51,12 @@ from deltasim.effects import EFFECTS
 from deltasim.errors import ConfigError, DeltaSimError
 from deltasim.names import Controller, DerivativeInput, GainsPreset, ParametersPreset, TrajectoryName
 from deltasim.scenarios import NAME_PATTERN, Scenario
-from deltasim.trajectory import TrajectorySpec
+from deltasim.trajectory import Motion
 
 __all__ = ["CAMPAIGN_KEYS", "DEFAULT_CHUNK_SIZE", "CampaignSpec", "Parameter", "load_spec", "parse_spec"]
 
 CAMPAIGN_KEYS = ("name", "samples", "seed", "trajectories", "controllers", "controller_args", "gains", "model",
-                 "fopid_derivative", "compare", "chunk_size", "robot")
+                 "fopid_derivative", "compare", "chunk_size", "robot", "allow_stops")
 """The keys of the ``[campaign]`` table."""
 TABLES = ("campaign", "scenario", "parameters")
 DEFAULT_CHUNK_SIZE = 32
@@ -95,7 +96,7 @@ class CampaignSpec:
     name: str
     samples: int
     seed: int
-    trajectories: tuple[TrajectorySpec, ...]
+    trajectories: tuple[Motion, ...]
     controllers: tuple[str, ...]
     """Built-in names or plug-in specs (a relative plug-in file resolved against the spec's folder)."""
     scenario: Scenario
@@ -207,7 +208,10 @@ def parse_spec(data: dict, where: str = "campaign spec", base_dir: str | Path = 
 
     hashes: dict[str, str] = {}
     robot = _robot(where, campaign, base, robot_dir, hashes)
-    trajectories = _trajectories(where, campaign, base, robot.geometry)
+    allow_stops = campaign.get("allow_stops", False)
+    if not isinstance(allow_stops, bool):
+        raise ConfigError(f"{where}: campaign.allow_stops must be true or false, got {allow_stops!r}")
+    trajectories = _trajectories(where, campaign, base, robot.geometry, allow_stops)
     controllers = _controllers(where, campaign, base, hashes)
     controller_args = campaign.get("controller_args", {})
     if not isinstance(controller_args, dict):
@@ -303,9 +307,9 @@ def robot_dir_of(folder) -> str | None:
     return None if is_authors_robot(folder) else str(folder.path)
 
 
-def _trajectories(where: str, campaign: dict, base: Path, geometry) -> tuple[TrajectorySpec, ...]:
+def _trajectories(where: str, campaign: dict, base: Path, geometry, allow_stops: bool = False) -> tuple[Motion, ...]:
     from deltasim.kinematics import DeltaKinematics
-    from deltasim.trajectory import resolve_trajectory
+    from deltasim.motion import resolve_motion
 
     if "trajectories" not in campaign:
         raise ConfigError(f"{where}: campaign.trajectories is missing ({TrajectoryName.listing()} or trajectory JSON files)")
@@ -314,7 +318,7 @@ def _trajectories(where: str, campaign: dict, base: Path, geometry) -> tuple[Tra
     for text in _names(where, "campaign.trajectories", campaign["trajectories"]):
         named = TrajectoryName.has(text.upper())
         try:
-            out.append(resolve_trajectory(text if named else _relative_to(base, text), kinematics))
+            out.append(resolve_motion(text if named else _relative_to(base, text), kinematics, allow_stops=allow_stops))
         except DeltaSimError as exc:
             raise ConfigError(f"{where}: campaign.trajectories: {str(exc).splitlines()[0]}") from None
     names = [t.name for t in out]

@@ -31,7 +31,8 @@ def add_parser(sub) -> None:
                     f"Exit status {ExitCode.RUN_FAILED:d} if any run failed or diverged (the others still complete).",
     )
     p.add_argument("--traj", nargs="+", default=list(TrajectoryName.values()), metavar="T",
-                   help=f"{TrajectoryName.listing()} or trajectory JSON files (default: %(default)s)")
+                   help=f"{TrajectoryName.listing()}, waypoint JSON files or sampled trajectories (FILE.csv|.json|.npz; docs/trajectories.md) (default: %(default)s)")
+    p.add_argument("--allow-stops", action="store_true", help="run motions whose path reaches a mechanical stop (refused otherwise)")
     p.add_argument("--ctrl", nargs="+", default=list(Controller.values()), metavar="CTRL",
                    help=f"controllers: {Controller.listing()} or FILE.py:NAME / package.module:NAME plug-ins (default: %(default)s)")
     p.add_argument("--ctrl-args", metavar="JSON", default="{}", help="keyword arguments of every plug-in controller, a JSON object (default {})")
@@ -67,12 +68,12 @@ def handle(args: argparse.Namespace) -> ExitCode:
     from deltasim.errors import ConfigError
     from deltasim.executors import make_executor
     from deltasim.kinematics import DeltaKinematics
+    from deltasim.motion import resolve_motion
     from deltasim.robot import robot_folder
-    from deltasim.trajectory import resolve_trajectory
 
     robot = robot_folder(args.robot)
     kinematics = DeltaKinematics(robot.geometry)  # named trajectories must fit this robot's workspace
-    trajectories = [resolve_trajectory(t, kinematics) for t in dict.fromkeys(args.traj)]
+    trajectories = [resolve_motion(t, kinematics, allow_stops=args.allow_stops) for t in dict.fromkeys(args.traj)]
     conditions = args.condition if args.condition is not None else ([] if args.scenario else list(Condition.values()))
     scenarios = [scenario_from_args(args, c) for c in dict.fromkeys(conditions)]
     scenarios += [scenario_from_args(args, None, path) for path in dict.fromkeys(args.scenario)]

@@ -23,7 +23,10 @@ from deltasim.names import Condition, Controller, GainsPreset, ParametersPreset,
 def add_parser(sub) -> None:
     """Register ``deltasim run`` on the CLI's subparsers."""
     p = sub.add_parser("run", help="simulate one tracking run, log it to MCAP and print the paper's indexes")
-    p.add_argument("--traj", default=TrajectoryName.T1.value, help=f"{TrajectoryName.listing()} or a trajectory JSON file (default %(default)s)")
+    p.add_argument("--traj", default=TrajectoryName.T1.value,
+                   help=f"{TrajectoryName.listing()}, a waypoint JSON file, or a sampled trajectory FILE.csv|.json|.npz "
+                        "(a time series of joint angles or platform positions: docs/trajectories.md) (default %(default)s)")
+    p.add_argument("--allow-stops", action="store_true", help="run a motion whose path reaches a mechanical stop (refused otherwise)")
     p.add_argument("--ctrl", default=Controller.FOPID.value, metavar="CTRL",
                    help=f"{Controller.listing(' or ')} (computed torque with that outer loop), or your controller: FILE.py:NAME or "
                         "package.module:NAME, NAME a class or function called with dt_s= and --ctrl-args (default %(default)s)")
@@ -51,11 +54,11 @@ def handle(args: argparse.Namespace) -> ExitCode:
     """Simulate, write the log and the metrics file, print the indexes (beside the paper's for T1-T3)."""
     from deltasim.control.plugins import ControllerSpec, parse_controller_args
     from deltasim.metrics import format_table, load_paper_results, paper_indexes
+    from deltasim.motion import resolve_motion
     from deltasim.plant import route_mujoco_warnings_to_logging
     from deltasim.robot import robot_folder
     from deltasim.runfiles import RunFiles, run_settings, simulate_into
     from deltasim.simulate import RunConfig, plant_for
-    from deltasim.trajectory import resolve_trajectory
 
     route_mujoco_warnings_to_logging()
     ControllerSpec(args.ctrl).check()
@@ -63,7 +66,7 @@ def handle(args: argparse.Namespace) -> ExitCode:
     scenario = scenario_from_args(args, args.condition, args.scenario)  # checks the values before the plant uses one
     robot = robot_folder(args.robot)
     plant = plant_for(scenario, robot.geometry, robot.path)
-    trajectory = resolve_trajectory(args.traj, plant.kinematics)  # named ones too: another robot's workspace differs
+    trajectory = resolve_motion(args.traj, plant.kinematics, allow_stops=args.allow_stops)  # named ones too: another robot's workspace differs
     config = RunConfig.on_robot(
         robot, trajectory=trajectory, controller=args.ctrl, gains_source=args.gains, parameters_source=model_default(args, robot),
         scenario=scenario, seed=args.seed, fopid_derivative=args.fopid_derivative, controller_args=args.ctrl_args,

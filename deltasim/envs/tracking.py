@@ -57,11 +57,12 @@ from deltasim.control.interface import Reference, Sensors
 from deltasim.dynamics import load_parameters
 from deltasim.errors import ConfigError, DeltaSimError, DivergenceError
 from deltasim.kinematics import closed_chain_qpos, home_position_m
+from deltasim.motion import check_motion, resolve_motion
 from deltasim.names import Condition, Controller, DerivativeInput, GainsPreset, NameEnum, ParametersPreset, TrajectoryName
 from deltasim.plant import DeltaPlant
 from deltasim.scenarios import Scenario, compose, load_scenario
 from deltasim.simulate import CONTROL_PERIOD_S, TORQUE_LIMIT_NM, ClosedLoop, RunConfig, build_controller, plant_for
-from deltasim.trajectory import JointReference, TrajectorySpec, joint_reference, resolve_trajectory, validate
+from deltasim.trajectory import JointReference, Motion, TrajectorySpec, joint_reference, validate
 
 __all__ = ["ENV_ID", "OBSERVATION_LAYOUT", "OBSERVATION_SIZE", "ActionMode", "DeltaTrackingEnv", "observation_records",
            "random_trajectory"]
@@ -237,8 +238,8 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
     Parameters (all keyword; ``gymnasium.make(ENV_ID, **options)``)
     ----------
     trajectory
-        ``"T1"``, ``"T2"``, ``"T3"``, a trajectory file (JSON, `deltasim.trajectory.load_trajectory`),
-        a `TrajectorySpec`, or ``"random"``: new waypoints at every reset from the environment's
+        ``"T1"``, ``"T2"``, ``"T3"``, a trajectory file (waypoint JSON, or a sampled CSV, JSON or
+        NPZ: `deltasim.motion.resolve_motion`), a `TrajectorySpec` or `deltasim.sampled.SampledTrajectory`, or ``"random"``: new waypoints at every reset from the environment's
         seeded generator (`random_trajectory`). ``reset(options={"trajectory": ...})`` changes it
         from that episode on.
     scenario
@@ -276,7 +277,7 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": int(round(1.0 / CONTROL_PERIOD_S))}  # noqa: RUF012 - Gymnasium's Env declares it so
     """One frame per control step is real time: 1000 frames per second."""
 
-    def __init__(self, *, trajectory: str | Path | TrajectorySpec = TrajectoryName.T1.value,
+    def __init__(self, *, trajectory: str | Path | Motion = TrajectoryName.T1.value,
                  scenario: str | Path | Scenario = Condition.NOMINAL.value,
                  action: str = ActionMode.TORQUE.value, action_limit_nm: float | None = None,
                  controller: str = Controller.FOPID.value, gains: str = GainsPreset.PAPER.value,
@@ -342,7 +343,7 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(OBSERVATION_SIZE,), dtype=np.float64)
         self._low, self._high = self.action_space.low.copy(), self.action_space.high.copy()
         self._limit_squared = limit * limit
-        self._cached: tuple[TrajectorySpec, JointReference, np.ndarray] | None = None
+        self._cached: tuple[Motion, JointReference, np.ndarray] | None = None
         self._renderer: Any = None
         self._reference_world: np.ndarray | None = None
         self._done = True
@@ -352,21 +353,21 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         """The episode's loop: its record (``loop.record``) and indexes (``loop.indexes()``)."""
 
     # -- episodes ---------------------------------------------------------------------------------
-    def _check_trajectory(self, value: Any) -> TrajectorySpec | None:
-        """The trajectory option as a spec (None for random ones), checked against the workspace."""
+    def _check_trajectory(self, value: Any) -> Motion | None:
+        """The trajectory option as a motion (None for random ones), checked against the robot (`deltasim.motion.check_motion`)."""
         if isinstance(value, str) and value.lower() == RANDOM_TRAJECTORY:
             return None
         try:
-            if isinstance(value, TrajectorySpec):
-                validate(value, self.plant.kinematics)
+            if isinstance(value, Motion) and not isinstance(value, str | Path):
+                check_motion(value, self.plant.kinematics)
                 return value
             if isinstance(value, (str, Path)) and str(value):
-                return resolve_trajectory(value, self.plant.kinematics)
+                return resolve_motion(value, self.plant.kinematics)
         except DeltaSimError as exc:
             raise _fail("trajectory", str(exc)) from None
-        raise _fail("trajectory", f"must be T1, T2, T3, a trajectory file, a TrajectorySpec or {RANDOM_TRAJECTORY!r}, got {value!r}")
+        raise _fail("trajectory", f"must be T1, T2, T3, a trajectory file, a TrajectorySpec, a SampledTrajectory or {RANDOM_TRAJECTORY!r}, got {value!r}")
 
-    def _reference(self, spec: TrajectorySpec) -> tuple[JointReference, np.ndarray]:
+    def _reference(self, spec: Motion) -> tuple[JointReference, np.ndarray]:
         """The joint reference of `spec` and the reference part of every observation, (n + 1, 19)
         (the last row: the final pose held, one period after the last sample)."""
         if self._cached is not None and self._cached[0] == spec:
