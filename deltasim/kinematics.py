@@ -310,14 +310,25 @@ def arm_rotation(g: DeltaGeometry, chain: int, alpha: float) -> np.ndarray:
     return np.column_stack([x_arm, t, z_arm])
 
 
-def _quat_from_z(direction: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of the smallest rotation taking +z onto `direction`."""
-    d = direction / np.linalg.norm(direction)
-    w = 1.0 + d[2]
-    if w < 1e-12:  # opposite: rotate π about x
-        return np.array([0.0, 1.0, 0.0, 0.0])
-    q = np.array([w, -d[1], d[0], 0.0])
-    return q / np.linalg.norm(q)
+def _quats_from_z(direction: np.ndarray) -> np.ndarray:
+    """Unit quaternions (w, x, y, z), (N, 4), of the smallest rotations taking +z onto each direction (N, 3)."""
+    d = direction / np.linalg.norm(direction, axis=-1, keepdims=True)
+    w = 1.0 + d[:, 2]
+    q = np.stack([w, -d[:, 1], d[:, 0], np.zeros_like(w)], axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    q[w < 1e-12] = (0.0, 1.0, 0.0, 0.0)  # opposite: rotate π about x
+    return q
+
+
+def _quat_matrices(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (N, 3, 3) of unit quaternions (w, x, y, z), (N, 4)."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
+    ], axis=-2)
 
 
 def closed_chain_qpos(g: DeltaGeometry, position_m: np.ndarray, kinematics: DeltaKinematics | None = None) -> np.ndarray:
@@ -327,15 +338,72 @@ def closed_chain_qpos(g: DeltaGeometry, position_m: np.ndarray, kinematics: Delt
     ball joints' quaternions (parallel rods, so equal), then the platform's free joint (MuJoCo
     world position and Σ's orientation, since the platform only translates).
     """
-    kin = kinematics or DeltaKinematics(g)
     p = np.asarray(position_m, float)
+    return closed_chain_states(g, p.reshape(1, 3), kinematics=kinematics)[0][0]
+
+
+def closed_chain_states(g: DeltaGeometry, position_m: np.ndarray, velocity_m_s: np.ndarray | None = None,
+                        acceleration_m_s2: np.ndarray | None = None, kinematics: DeltaKinematics | None = None
+                        ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """MuJoCo's qpos (N, nq), qvel (N, nv) and qacc (N, nv) of the whole mechanism moving with the
+    platform's p, ṗ, p̈ (Σ, (N, 3) each), every loop closed exactly; qvel (qacc) None without ṗ (p̈).
+
+    Chain i: the shoulder α_i, α̇_i = J ṗ, α̈_i = J p̈ + J̇ ṗ. Its rods are parallel to
+    w = p − C_i(α_i) (eq. 10), of length L_b, with ẇ = ṗ − C_i' α̇_i and ẅ = p̈ − C_i'' α̇_i² − C_i' α̈_i;
+    each turns with ω_r = d × ḋ (d = w / L_b: no spin about its own axis, which the loops leave
+    free and only its ~4·10⁻⁷ kg·m² spin inertia feels), the arm with ω_a = −α̇_i t_i (its hinge is
+    the arm's −y). A ball joint's qvel is the rod's angular velocity relative to the arm in the
+    rod's frame, R_rᵀ(ω_r − ω_a), its qacc the time derivative of that, R_rᵀ(ω̇_r − ω̇_a + ω_r × ω_a).
+    The platform's free joint: MuJoCo world position and Σ's orientation; world linear velocity and
+    acceleration, no rotation.
+    """
+    kin = kinematics or DeltaKinematics(g)
+    p = np.asarray(position_m, float).reshape(-1, 3)
+    n = len(p)
     alpha = kin.inverse(p, check=False)
-    qpos: list[np.ndarray] = []
+    moving = velocity_m_s is not None
+    accelerating = moving and acceleration_m_s2 is not None
+    if moving:
+        v = np.asarray(velocity_m_s, float).reshape(-1, 3)
+        alpha_dot = kin.joint_velocity(p, alpha, v)
+    if accelerating:
+        a = np.asarray(acceleration_m_s2, float).reshape(-1, 3)
+        alpha_ddot = kin.joint_acceleration(p, alpha, v, alpha_dot, a)
+    centres = kin.sphere_centres(alpha)
+    qpos, qvel, qacc = [], [], []
+    la = g.arm_length_m
     for i in range(3):
-        rot = arm_rotation(g, i, alpha[i])
-        u = g.radial_unit(i)
-        rod_dir_base = p + g.platform_radius_m * u - (g.base_radius_m * u + g.arm_length_m * rot[:, 0])
-        q_rod = _quat_from_z(rot.T @ rod_dir_base)
-        qpos += [alpha[i : i + 1], q_rod, q_rod]  # shoulder, rod a, rod b
-    qpos += [base_to_world(g, p), np.array(BASE_QUAT_WORLD)]
-    return np.concatenate(qpos)
+        u, t = g.radial_unit(i), g.tangent_unit(i)
+        z = np.cross(u, t)
+        c, s = np.cos(alpha[:, i])[:, None], np.sin(alpha[:, i])[:, None]
+        x_arm, z_arm = c * u + s * z, -s * u + c * z
+        arm = np.stack([x_arm, np.broadcast_to(t, x_arm.shape), z_arm], axis=-1)  # Σ ← arm, (N, 3, 3)
+        w = p - centres[:, i, :]
+        q_rod = _quats_from_z(np.einsum("nji,nj->ni", arm, w))
+        qpos += [alpha[:, i:i + 1], q_rod, q_rod]  # shoulder, rod a, rod b
+        if not moving:
+            continue
+        rod = arm @ _quat_matrices(q_rod)  # Σ ← rod
+        length = np.linalg.norm(w, axis=-1, keepdims=True)
+        d = w / length
+        ad = alpha_dot[:, i:i + 1]
+        w_dot = v - la * z_arm * ad
+        omega_rod = np.cross(d, w_dot / length)
+        omega_arm = -ad * t
+        ball_vel = np.einsum("nji,nj->ni", rod, omega_rod - omega_arm)
+        qvel += [ad, ball_vel, ball_vel]
+        if not accelerating:
+            continue
+        add = alpha_ddot[:, i:i + 1]
+        w_ddot = a + la * x_arm * ad**2 - la * z_arm * add
+        omega_rod_dot = np.cross(d, w_ddot / length)
+        ball_acc = np.einsum("nji,nj->ni", rod, omega_rod_dot + add * t + np.cross(omega_rod, omega_arm))
+        qacc += [add, ball_acc, ball_acc]
+    qpos += [base_to_world(g, p), np.broadcast_to(np.array(BASE_QUAT_WORLD), (n, 4))]
+    to_world = np.array([1.0, -1.0, -1.0])  # Σ is π about world x: velocities map as (x, −y, −z)
+    if moving:
+        qvel += [v * to_world, np.zeros((n, 3))]
+    if accelerating:
+        qacc += [a * to_world, np.zeros((n, 3))]
+    return (np.concatenate(qpos, axis=1), np.concatenate(qvel, axis=1) if moving else None,
+            np.concatenate(qacc, axis=1) if accelerating else None)

@@ -373,6 +373,60 @@ class DeltaPlant:
         for w, count in zip(self.data.warning, warnings.tolist()):
             w.number = count
 
+    # -- inverse dynamics ------------------------------------------------------------------------
+    def tree_forces(self, qpos: np.ndarray, qvel: np.ndarray, qacc: np.ndarray) -> np.ndarray:
+        """The generalized forces f = M(q) q̈ + c(q, q̇) − f_passive(q, q̇) that the model's kinematic
+        tree needs to move with given states: MuJoCo's recursive Newton–Euler (`mj_rne` with the
+        accelerations: body inertias, Coriolis, centrifugal and gravity terms) plus the joints'
+        armature times q̈, minus the passive forces (`mj_passive`: the joints' damping). The loops'
+        equality constraints and the joints' limits are left out: f is what the motors and the
+        loops' constraint forces supply together (`deltasim.inverse_dynamics` separates the two).
+
+        Parameters
+        ----------
+        qpos
+            (N, nq) configurations.
+        qvel, qacc
+            (N, V, nv): V velocity and acceleration states at each configuration (the positions'
+            kinematics are computed once per configuration).
+
+        Returns
+        -------
+        (N, V, nv) generalized forces; equal to MuJoCo's `mj_inverse` with the constraints disabled
+        (``tests/test_inverse_dynamics.py``).
+        """
+        m = self.model
+        qpos, qvel, qacc = (np.ascontiguousarray(x, dtype=float) for x in (qpos, qvel, qacc))
+        if qpos.ndim != 2 or qpos.shape[1] != m.nq or qvel.ndim != 3 or qvel.shape[::2] != (len(qpos), m.nv) or qacc.shape != qvel.shape:
+            raise ValueError(f"expected qpos (N, {m.nq}), qvel and qacc (N, V, {m.nv}), got {qpos.shape}, {qvel.shape}, {qacc.shape}")
+        data = mujoco.MjData(m)  # the plant's own state stays as it is
+        out = np.empty(qvel.shape)
+        passive = np.empty(qvel.shape)
+        qpos_v, qvel_v, qacc_v, passive_v = data.qpos, data.qvel, data.qacc, data.qfrc_passive
+        kinematics, com_position, com_velocity, rne, passive_forces = (mujoco.mj_kinematics, mujoco.mj_comPos, mujoco.mj_comVel,
+                                                                       mujoco.mj_rne, mujoco.mj_passive)
+        # a variant with the velocity of the one before it needs neither its velocity stage nor its passive forces again
+        same = np.concatenate([np.zeros((len(qpos), 1), dtype=bool), np.all(qvel[:, 1:] == qvel[:, :-1], axis=2)], axis=1).tolist()
+        for k in range(len(qpos)):
+            qpos_v[:] = qpos[k]
+            kinematics(m, data)
+            com_position(m, data)
+            for vel, acc, force, passive_row, repeated in zip(qvel[k], qacc[k], out[k], passive[k], same[k]):
+                if repeated:
+                    passive_row[:] = passive_v
+                else:
+                    qvel_v[:] = vel
+                    com_velocity(m, data)
+                    passive_forces(m, data)
+                    passive_row[:] = passive_v
+                qacc_v[:] = acc
+                rne(m, data, 1, force)
+        return out + qacc * m.dof_armature - passive
+
+    def actuator_gears(self) -> np.ndarray:
+        """The three motors' gears (generalized force on its shoulder per unit ctrl; −1: ctrl lifts the arm)."""
+        return self.model.actuator_gear[self._actuators, 0].copy()
+
     # -- diagnostics -----------------------------------------------------------------------------
     def holding_torque_nm(self, position_m: np.ndarray) -> np.ndarray:
         """Motor torques (N·m, positive lifting) that hold the robot at rest at p (Σ, m).

@@ -102,3 +102,24 @@ def _save(fig, path: Path) -> Path:
     finally:
         plt.close(fig)
     return path
+
+
+def plot_torques(t_s: np.ndarray, torque_nm: np.ndarray, physical_torque_nm: np.ndarray, speed_rad_s: np.ndarray,
+                 power_w: np.ndarray, path: str | Path, title: str = "") -> Path:
+    """Motor sizing (`deltasim torques`): per joint the torque (MuJoCo and the analytic model), the speed and the power."""
+    fig, axes = plt.subplots(3, 3, sharex=True, figsize=(11, 6.5))
+    for i in range(3):
+        axes[0, i].plot(t_s, torque_nm[:, i], lw=0.9, label="MuJoCo (closed chains)")
+        axes[0, i].plot(t_s, physical_torque_nm[:, i], "k--", lw=0.7, label="physical model (eq. 14-15)")
+        axes[0, i].set_title(f"joint {i + 1}")
+        axes[1, i].plot(t_s, speed_rad_s[:, i], "C2", lw=0.9)
+        axes[2, i].plot(t_s, power_w[:, i], "C3", lw=0.9)
+        axes[2, i].set_xlabel("t [s]")
+        for ax in axes[:, i]:
+            ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("shoulder torque [N·m]\n(positive lifting)")
+    axes[1, 0].set_ylabel("shoulder speed [rad/s]")
+    axes[2, 0].set_ylabel("power [W]")
+    axes[0, 0].legend(loc="best", fontsize=7)
+    fig.suptitle(f"{title}: torques to follow the motion exactly (inverse dynamics)")
+    return _save(fig, Path(path))

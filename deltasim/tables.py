@@ -124,12 +124,11 @@ def read_table(path: str | os.PathLike, what: str, error: type[Exception], max_b
 def _check_names(names: list[str], path: Path, what: str, error: type[Exception], line_no: int) -> None:
     if any(not n for n in names):
         raise error(f"{what} {path}: the header (line {line_no}) has an empty column name")
+    if all(_is_float(n) for n in names):
+        raise error(f"{what} {path}: line {line_no} is numbers, not a header; the first line that is not a comment must name the columns")
     repeated = sorted({n for n in names if names.count(n) > 1})
     if repeated:
         raise error(f"{what} {path}: the header (line {line_no}) names column {repeated[0]!r} twice")
-    numeric = [n for n in names if _is_float(n)]
-    if len(numeric) == len(names):
-        raise error(f"{what} {path}: line {line_no} is numbers, not a header; the first line that is not a comment must name the columns")
 
 
 def _is_float(text: str) -> bool:
