@@ -159,18 +159,32 @@ def shoulder_torques(plant: DeltaPlant, reference: JointReference, knot_spacing_
     travel = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
     stretches = _stretches(p, v, a)
     knots = _knots(stretches, travel, knot_spacing_m)
-    table = _coefficients(plant, p[knots])  # (K, 13, 3)
-    coefficients = np.empty((len(p), 13, 3))
+    table = _coefficients(plant, p[knots]).reshape(len(knots), 39)  # 13 coefficients x 3 joints per knot
+    # Every sample's coefficients are a cubic in its local coordinate x on one piece: the pieces of each
+    # stretch's spline along the path, one constant piece per hold and per knot of a short stretch.
+    pieces, piece, x = [], np.empty(len(p), dtype=np.intp), np.zeros(len(p))
+    count = 0
     for first, last, moving in stretches:  # samples first..last, both included
-        rows = slice(int(np.searchsorted(knots, first)), int(np.searchsorted(knots, last)) + 1)
+        rows = np.arange(np.searchsorted(knots, first), np.searchsorted(knots, last) + 1)
+        if moving and len(rows) >= 4:
+            spline = _spline(travel[knots[rows]], table[rows])  # PPoly: c (4, pieces, 39), breakpoints x
+            found = np.clip(np.searchsorted(spline.x, travel[first:last + 1], side="right") - 1, 0, len(spline.x) - 2)
+            piece[first:last + 1] = count + found
+            x[first:last + 1] = travel[first:last + 1] - spline.x[found]
+            pieces.append(np.moveaxis(spline.c, 0, 1)[:, ::-1])  # (pieces, 4, 39), ascending powers
+            count += spline.c.shape[1]
+            continue
         if not moving:
-            coefficients[first:last + 1] = table[rows.start]  # a hold: one pose
-        elif rows.stop - rows.start >= 4:
-            coefficients[first:last + 1] = _spline(travel[knots[rows]], table[rows])(travel[first:last + 1])
-        else:  # a stretch of a few samples: every one is a knot
-            coefficients[first:last + 1] = table[rows]
+            rows = rows[:1]  # a hold's one pose: its first sample is its knot
+        constant = np.zeros((len(rows), 4, 39))
+        constant[:, 0] = table[rows]
+        pieces.append(constant)
+        piece[first:last + 1] = count if not moving else count + np.searchsorted(knots[rows], np.arange(first, last + 1))
+        count += len(rows)
+    powers = np.stack([np.ones_like(x), x, x * x, x * x * x], axis=1)[:, None, :]
+    coefficients = np.matmul(powers, np.concatenate(pieces)[piece])[:, 0].reshape(len(p), 13, 3)
     features = np.concatenate([np.ones((len(p), 1)), a, v * v, v, np.stack([v[:, i] * v[:, j] for i, j in _PAIRS], axis=1)], axis=1)
-    return np.einsum("nf,nfk->nk", features, coefficients)
+    return np.matmul(features[:, None, :], coefficients)[:, 0]
 
 
 def _spline(x: np.ndarray, y: np.ndarray):

@@ -33,9 +33,15 @@ Prints:
     --dask-chunk), side by side; engines started and warmed up outside the timing.
 11. with --campaign: the wall time of ``deltasim campaign examples/campaigns/throughput.toml``
     (1000 samples x 2 controllers on T1) as a process, against its physics floor.
+12. motor sizing by inverse dynamics (``deltasim torques``, `deltasim.inverse_dynamics`): the
+    shoulder torques along --traj at 1 ms (MuJoCo's coefficients at knots every 10 mm of travel,
+    and MuJoCo at every sample), real-time factor and cost per 1 ms of motion as a fraction of one
+    raw mj_step, the two measured alternately (best of --torques-repeat); the motion's sampling
+    (the joint reference) and the analytic model's torques apart. --only-torques: this section alone.
 
 Usage: python scripts/bench.py [--traj T1] [--ctrl fopid] [--repeat 3] [--process-repeat 5] [--batch] [--jobs 2] [--env-repeat 5] [--no-fmu]
                                [--dask] [--dask-samples 16] [--dask-chunk 4] [--dask-repeat 3] [--only-dask] [--campaign]
+                               [--only-torques] [--torques-repeat 7]
 """
 
 from __future__ import annotations
@@ -520,6 +526,46 @@ def print_dask_overhead(workers: int, samples: int, chunk: int, repeat: int) -> 
           f"a task here is {r['task_s']:.1f} s of work, so Dask's own cost is {100 * r['dask_task_s'] / r['task_s']:.3f} % of it")
 
 
+def torques_section(traj: str, repeat: int) -> None:
+    """Section 12: the inverse dynamics of `deltasim torques` against raw mj_step, measured in turn."""
+    from deltasim.inverse_dynamics import KNOT_SPACING_M, physical_model_torques, shoulder_torques
+    from deltasim.plant import DeltaPlant
+    from deltasim.trajectory import joint_reference, named_trajectory
+
+    plant = DeltaPlant()
+    spec = named_trajectory(traj)
+    reference = joint_reference(spec, plant.kinematics)
+    shoulder_torques(plant, reference)  # first call: imports (scipy.interpolate), caches
+    steps = len(reference)
+
+    def timed(function) -> float:
+        start = time.perf_counter()
+        function()
+        return time.perf_counter() - start
+
+    measured = {"physics": [], "knots": [], "exact": [], "reference": [], "model": []}
+    for _ in range(repeat):
+        measured["physics"].append(raw_physics(0.0, 5000))
+        measured["knots"].append(timed(lambda: shoulder_torques(plant, reference)))
+        measured["physics"].append(raw_physics(0.0, 5000))
+        measured["exact"].append(timed(lambda: shoulder_torques(plant, reference, 0.0)))
+        measured["reference"].append(timed(lambda: joint_reference(spec, plant.kinematics)))
+        measured["model"].append(timed(lambda: physical_model_torques(plant, reference)))
+    physics = min(measured["physics"])
+    duration = spec.duration_s
+    print(f"\n12. motor sizing by inverse dynamics, {traj} at 1 ms ({steps} samples, {duration:.2f} s of motion; best of {repeat}, "
+          f"measured in turn with raw mj_step {physics * 1e6:.1f} us, range {min(measured['physics']) * 1e6:.1f}-"
+          f"{max(measured['physics']) * 1e6:.1f})")
+    for label, key in ((f"MuJoCo at knots every {KNOT_SPACING_M * 1e3:g} mm (the default)", "knots"), ("MuJoCo at every sample (--exact)", "exact")):
+        best, worst = min(measured[key]), max(measured[key])
+        per_ms = best / steps
+        print(f"   {label:44s} {best * 1e3:7.1f} ms (worst {worst * 1e3:.1f}) = {duration / best:6.0f}x real time (worst {duration / worst:.0f}x); "
+              f"{per_ms * 1e6:5.2f} us per 1 ms of motion = {per_ms / physics:5.3f} raw mj_step "
+              f"(1000x real time is 1 us = {1e-6 / physics:5.3f} raw mj_step here)")
+    print(f"   the motion's sampling (joint reference)       {min(measured['reference']) * 1e3:7.1f} ms; "
+          f"the analytic model's torques {min(measured['model']) * 1e3:.1f} ms")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--traj", default=TrajectoryName.T1.value)
@@ -538,7 +584,12 @@ def main() -> None:
     parser.add_argument("--dask-samples", type=int, default=16, help="samples of the section-10 campaign (x 2 controllers)")
     parser.add_argument("--dask-chunk", type=int, default=4, help="samples per task in section 10")
     parser.add_argument("--dask-repeat", type=int, default=3)
+    parser.add_argument("--only-torques", action="store_true", help="only section 12 (motor sizing by inverse dynamics)")
+    parser.add_argument("--torques-repeat", type=int, default=7, help="alternated measurements in section 12 (best kept)")
     args = parser.parse_args()
+    if args.only_torques:
+        torques_section(args.traj, max(1, args.torques_repeat))
+        return
     if args.only_dask:
         print_dask_overhead(args.jobs, args.dask_samples, args.dask_chunk, args.dask_repeat)
         return
@@ -615,6 +666,7 @@ def main() -> None:
             wall = time.perf_counter() - start
         print(f"\n6. full default batch (3 trajectories x 2 controllers x 4 conditions = 24 runs, --jobs {args.jobs}): {wall:.1f} s wall")
 
+    torques_section(args.traj, max(1, args.torques_repeat))
     if args.dask:
         print_dask_overhead(args.jobs, args.dask_samples, args.dask_chunk, args.dask_repeat)
     if args.campaign:
