@@ -1,4 +1,4 @@
-"""Command-line front end: ``deltasim run | tune | model | identify | excite | batch | campaign | replay | export-fmu | torques``.
+"""Command-line front end: ``deltasim run | tune | model | identify | excite | batch | campaign | replay | export-fmu | torques | compare``.
 
 The CLI is a face on the library: one module per command registers its options
 (``add_parser``) and a handler that calls library functions, prints, and returns an `ExitCode`.
@@ -26,7 +26,7 @@ try:  # Ctrl-C while the command line is still being imported: one line and 130,
     from collections.abc import Iterator, Sequence
     from contextlib import contextmanager
 
-    from deltasim.cli import batch, campaign, excite, export_fmu, identify, model, replay, run, torques, tune
+    from deltasim.cli import batch, campaign, compare, excite, export_fmu, identify, model, replay, run, torques, tune
     from deltasim.cli.common import ExitCode, OneLineParser
 except (KeyboardInterrupt, ImportError) as _exc:
     if not isinstance(_exc, KeyboardInterrupt) and not (isinstance(_exc.__cause__, KeyboardInterrupt)
@@ -40,7 +40,7 @@ except (KeyboardInterrupt, ImportError) as _exc:
 
 __all__ = ["ExitCode", "build_parser", "main"]
 
-COMMANDS = (run, tune, model, identify, excite, batch, campaign, replay, export_fmu, torques)
+COMMANDS = (run, tune, model, identify, excite, batch, campaign, replay, export_fmu, torques, compare)
 """The command modules, in the order ``deltasim --help`` lists them."""
 
 
