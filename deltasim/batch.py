@@ -45,7 +45,7 @@ from deltasim.plant import route_mujoco_warnings_to_logging
 from deltasim.robot import RobotFolder
 from deltasim.runfiles import RunFiles, check_replaceable, record_failure, run_settings, simulate_into
 from deltasim.scenarios import PRESETS, Scenario
-from deltasim.simulate import CONTROL_PERIOD_S, RunConfig, ctc_parameters, simulate
+from deltasim.simulate import CONTROL_PERIOD_S, RunConfig, ctc_parameters, describe_stops, simulate
 from deltasim.trajectory import Motion
 
 __all__ = [
@@ -113,6 +113,8 @@ class RunOutcome:
     indexes: dict = field(default_factory=dict)
     log_path: Path | None = None
     metrics_path: Path | None = None
+    stops: str = ""
+    """The mechanical stops a completed run rode (`deltasim.simulate.describe_stops`); empty if none."""
 
     @property
     def ok(self) -> bool:
@@ -235,7 +237,8 @@ def run_job(job: RunJob) -> RunOutcome:
                 raise
         return RunOutcome(*identity, status=RunStatus.OK, reason="", wall_time_s=time.perf_counter() - started,
                           simulated_s=result.steps * config.dt_s, indexes=result.indexes,
-                          log_path=files.log, metrics_path=files.metrics)
+                          log_path=files.log, metrics_path=files.metrics,
+                          stops=describe_stops(result.stop_details))
     except DivergenceError as exc:
         status, reason = RunStatus.DIVERGED, str(exc)
     except DeltaSimError as exc:

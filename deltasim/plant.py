@@ -333,6 +333,17 @@ class DeltaPlant:
         rows = np.flatnonzero(d.efc_type[: d.nefc] == mujoco.mjtConstraint.mjCNSTR_LIMIT_JOINT)
         return sorted({m.joint(int(d.efc_id[r])).name for r in rows})
 
+    def stop_depths_rad(self) -> dict[str, float]:
+        """How far (rad) each joint held by a mechanical stop is beyond it in the last step, by joint name:
+        the shoulder's angle past its range, the rod ball joint's rotation past its cone (MuJoCo's limit rows)."""
+        d, m = self.data, self.model
+        rows = np.flatnonzero(d.efc_type[: d.nefc] == mujoco.mjtConstraint.mjCNSTR_LIMIT_JOINT)
+        depths: dict[str, float] = {}
+        for row in rows.tolist():
+            name = m.joint(int(d.efc_id[row])).name
+            depths[name] = max(depths.get(name, 0.0), max(0.0, -float(d.efc_pos[row])))
+        return depths
+
     def physics_was_reset(self) -> bool:
         """True once MuJoCo has reset the simulation after a bad acceleration (an instability)."""
         return self.data.warning[self._bad_qacc].number > 0

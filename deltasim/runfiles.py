@@ -284,7 +284,7 @@ def write_metrics(result: RunResult, path: str | Path, settings: Mapping[str, An
         "indexes": result.indexes,
         "max_loop_closure_error_mm": float(np.max(result.series["loop_closure_error_mm"])),
         "max_platform_tilt_deg": float(np.max(result.series["platform_tilt_deg"])),
-        "mechanical_stops": result.stops,
+        "mechanical_stops": {joint: record.to_dict(config.dt_s) for joint, record in result.stop_details.items()},
         "settings": run_settings(config) if settings is None else dict(settings),
     }
     return write_json(path, document, sort_keys=True)

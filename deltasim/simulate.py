@@ -150,6 +150,43 @@ class RunResult:
     """MuJoCo's world-frame body poses at the /tf rate (the sampled steps only)."""
     stops: dict[str, float] = field(default_factory=dict)
     """Joints that reached a mechanical stop: name -> time (s) it first did."""
+    stop_details: dict[str, StopRecord] = field(default_factory=dict)
+    """The same joints: which stop, for how long and how deep (`StopRecord`)."""
+
+
+@dataclass
+class StopRecord:
+    """A joint's time at its mechanical stop during a run: the shoulder's range or a rod ball joint's cone."""
+
+    joint: str
+    first_s: float
+    last_s: float
+    steps: int = 0
+    """Control steps at the stop."""
+    deepest_deg: float = 0.0
+    """How far beyond the stop it went (MuJoCo's limit: the shoulder angle, the ball joint's rotation angle)."""
+    deepest_s: float = 0.0
+
+    @property
+    def stop(self) -> str:
+        return "shoulder range" if self.joint.startswith("shoulder") else "ball cone"
+
+    def to_dict(self, dt_s: float) -> dict:
+        return {"stop": self.stop, "first_s": self.first_s, "last_s": self.last_s, "time_at_stop_s": self.steps * dt_s,
+                "deepest_deg": self.deepest_deg, "deepest_s": self.deepest_s}
+
+
+
+def describe_stops(records: dict[str, StopRecord]) -> str:
+    """The stops a run rode, per kind of stop, for a warning line: which joints, when, how deep at most."""
+    parts = []
+    for kind in ("shoulder range", "ball cone"):
+        group = [r for r in records.values() if r.stop == kind]
+        if group:
+            deepest = max(group, key=lambda r: r.deepest_deg)
+            parts.append(f"{kind} of {', '.join(r.joint for r in group)} from t = {min(r.first_s for r in group):.3f} to "
+                         f"{max(r.last_s for r in group):.3f} s, at most {deepest.deepest_deg:.2f} deg beyond ({deepest.joint}, t = {deepest.deepest_s:.3f} s)")
+    return "; ".join(parts)
 
 
 def run_metadata(config: RunConfig, controller: dict) -> dict:
@@ -287,6 +324,7 @@ class _Recorder:
         self._keep_measurement = sensors.corrupted
         self._shaped = actuators.shaped
         self.stops: dict[str, float] = {}
+        self.stop_details: dict[str, StopRecord] = {}
         self._at_stops: set[str] = set()
         self.block_start = 0
         self.steps = 0
@@ -323,13 +361,19 @@ class _Recorder:
                               self.plant.physics_was_reset()) is not None
 
     def _note_stops(self, k: int) -> None:
-        """A joint at its stop: the first time, remember when and log an event."""
-        now = set(self.plant.at_stops())
+        """A joint at its stop: the first time, remember when and log an event; every step, how long and how deep."""
+        depths = self.plant.stop_depths_rad()
+        now = set(depths)
         t = float(self.record.time_s[k])
         for joint in sorted(now - self._at_stops):
             self.stops.setdefault(joint, t)
             if self.log is not None:
                 self.log.write_event(t, "mechanical_stop", f"{joint} reached its mechanical stop at t = {t:.3f} s", joint=joint)
+        for joint, depth in depths.items():
+            record = self.stop_details.setdefault(joint, StopRecord(joint, t, t))
+            record.last_s, record.steps = t, record.steps + 1
+            if math.degrees(depth) >= record.deepest_deg:
+                record.deepest_deg, record.deepest_s = math.degrees(depth), t
         self._at_stops = now
 
     def finish_block(self, stop: int) -> None:
@@ -624,7 +668,8 @@ def simulate(
         writer.close(complete=True)
     loop_wall_s = time.perf_counter() - loop_started
     return RunResult(config, loop.indexes(), True, "", n, time.perf_counter() - started, loop_wall_s,
-                     Path(log_path) if log_path else None, None, record, recorder.body_poses, dict(recorder.stops))
+                     Path(log_path) if log_path else None, None, record, recorder.body_poses, dict(recorder.stops),
+                     dict(sorted(recorder.stop_details.items())))
 
 
 def first_failure(t_s, alpha, torque, closure_mm, physics_reset: bool):

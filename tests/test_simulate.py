@@ -136,8 +136,14 @@ def test_a_run_that_reaches_a_stop_says_so(tmp_path):
     _, events = read_channel(log, "/events")
     stopped = {e["joint"]: e for e in events if e["kind"] == "mechanical_stop"}
     assert set(stopped) == set(r.stops) and all("reached its mechanical stop" in e["message"] for e in events)
-    metrics = write_metrics(r, tmp_path / "stop.metrics.json")
-    assert json.loads(metrics.read_text())["mechanical_stops"] == pytest.approx(r.stops)
+    metrics = json.loads(write_metrics(r, tmp_path / "stop.metrics.json").read_text())["mechanical_stops"]
+    assert {joint: m["first_s"] for joint, m in metrics.items()} == pytest.approx(r.stops)
+    for joint in ("shoulder1", "shoulder2", "shoulder3"):
+        m = metrics[joint]
+        assert m["stop"] == "shoulder range" and m["first_s"] <= m["deepest_s"] <= m["last_s"]
+        # MuJoCo's depth is the recorded angle's: the deepest step is as far below the stop as the arm went
+        assert m["deepest_deg"] == pytest.approx(PAPER_GEOMETRY.shoulder_range_deg[0] - math.degrees(np.min(r.series.alpha_rad[:, int(joint[-1]) - 1])), abs=0.05)
+        assert 0 < m["deepest_deg"] < 0.5 and m["time_at_stop_s"] > 0
 
 
 def test_the_papers_runs_reach_no_stop():

@@ -28,7 +28,8 @@ def add_parser(sub) -> None:
         "batch", help="run the robustness batch (trajectories x controllers x conditions) and write results.csv and report.md",
         description="Run every selected trajectory x controller x condition headless in parallel worker processes; "
                     "write each run's MCAP log and metrics file, results.csv, batch.json and report.md into --out. "
-                    f"Exit status {ExitCode.RUN_FAILED:d} if any run failed or diverged (the others still complete).",
+                    f"Exit status {ExitCode.RUN_FAILED:d} if any run failed or diverged (the others still complete), "
+                    f"{ExitCode.AT_STOP:d} if all completed but some rode a mechanical stop.",
     )
     p.add_argument("--traj", nargs="+", default=list(TrajectoryName.values()), metavar="T",
                    help=f"{TrajectoryName.listing()}, waypoint JSON files or sampled trajectories (FILE.csv|.json|.npz; docs/trajectories.md) (default: %(default)s)")
@@ -119,4 +120,11 @@ def _run(args: argparse.Namespace, configs, executor) -> ExitCode:
         print(f"deltasim: {len(result.failed)} of {len(result.outcomes)} runs did not complete: "
               + "; ".join(f"{o.run_name} {o.status.value}" for o in result.failed), file=sys.stderr)
         return ExitCode.RUN_FAILED
+    stopped = [o for o in result.outcomes if o.stops]
+    for o in stopped:
+        print(f"deltasim: warning: {o.run_name} rode a mechanical stop: {o.stops}", file=sys.stderr)
+    if stopped:
+        print(f"deltasim: {len(stopped)} of {len(result.outcomes)} runs rode a mechanical stop; their torques are not the motion's "
+              f"(exit status {ExitCode.AT_STOP:d})", file=sys.stderr)
+        return ExitCode.AT_STOP
     return ExitCode.OK

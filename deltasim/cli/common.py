@@ -39,6 +39,10 @@ class ExitCode(enum.IntEnum):
     """A usage or input error: a bad option, name, value or file (any `DeltaSimError`)."""
     RUN_FAILED = 3
     """A run diverged (its log is kept, marked incomplete), or a run of a batch failed."""
+    AT_STOP = 4
+    """A run completed but a joint reached a mechanical stop (a shoulder's range, a rod ball joint's cone): its
+    log and metrics are written, its results are not those of the motion asked for (``run``; ``batch`` when no
+    run failed). docs/outputs.md, "Exit status"."""
     INTERNAL = 70
     """A bug (EX_SOFTWARE): any exception that is not a `DeltaSimError`."""
     INTERRUPTED = 130

@@ -91,9 +91,14 @@ def handle(args: argparse.Namespace) -> ExitCode:
     print(format_table(result.indexes, compare=compare))
     print(f"log:     {log_path}")
     print(f"metrics: {metrics_path}")
-    for joint, t in result.stops.items():
-        print(f"note:    {joint} reached its mechanical stop at t = {t:.3f} s")
     if args.plot:
         for path in figures:
             print(f"figure:  {path}")
+    if result.stop_details:
+        sys.stdout.flush()
+        from deltasim.simulate import describe_stops
+
+        print(f"deltasim: warning: {config.run_name} rode a mechanical stop: {describe_stops(result.stop_details)}; "
+              f"its torques are not the motion's (exit status {ExitCode.AT_STOP:d})", file=sys.stderr)
+        return ExitCode.AT_STOP
     return ExitCode.OK
