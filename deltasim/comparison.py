@@ -21,46 +21,15 @@ from pathlib import Path
 import numpy as np
 
 from deltasim.errors import ConfigError, LogError
-from deltasim.names import NameEnum
+from deltasim.names import Quantity
 from deltasim.tables import read_table
+from deltasim.units import time_factor, unit_factor
 
 JUMP_FRACTION = 0.05
 """An acceleration jump: α̈ of a joint changes by more than this fraction of its largest |α̈| from one
 sample to the next (a smooth motion sampled at 1 ms changes by < 2 %; the authors' 6-1-6 plans by 1.5 %)."""
 TIME_NAMES = ("t", "t_s", "time", "time_s", "t_ms", "time_ms")
 """Time column names found without ``--time`` (any case); otherwise a column whose name starts with "time", else the first."""
-
-
-class Quantity(NameEnum):
-    """What is compared."""
-
-    TORQUE = "torque"
-    """The shoulder torques (N·m at the shoulder, positive lifting the arm in deltasim's files)."""
-    ANGLE = "angle"
-    """The joint angles α (rad, positive downward in deltasim's files)."""
-
-
-TORQUE_UNITS = {"N*m": 1.0, "N*mm": 1e-3, "N*cm": 1e-2, "kN*m": 1e3, "mN*m": 1e-3, "kN*mm": 1.0,
-                "lbf*in": 0.112984829027617, "lbf*ft": 1.3558179483314, "ozf*in": 0.00706155181422604, "kgf*m": 9.80665}
-"""Torque units, to N·m (``·``, ``.``, `` `` and ``-`` between the factors are read as ``*``; ``Nm``, ``Nmm`` too)."""
-ANGLE_UNITS = {"rad": 1.0, "deg": math.pi / 180.0, "mrad": 1e-3}
-TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "min": 60.0}
-
-
-def _unit_key(text: str) -> str:
-    key = text.strip()
-    for separator in ("·", ".", " ", "-", "⋅"):
-        key = key.replace(separator, "*")
-    return {"Nm": "N*m", "Nmm": "N*mm", "Ncm": "N*cm", "kNm": "kN*m", "mNm": "mN*m"}.get(key, key)
-
-
-def unit_factor(unit: str, quantity: str) -> float:
-    """The factor from `unit` to SI (N·m, rad) for `quantity`; one line naming the valid units otherwise."""
-    units = TORQUE_UNITS if quantity == Quantity.TORQUE else ANGLE_UNITS
-    key = _unit_key(unit) if quantity == Quantity.TORQUE else unit.strip()
-    if key not in units:
-        raise ConfigError(f"unknown {quantity} unit {unit!r}; valid: {', '.join(units)}")
-    return units[key]
 
 
 @dataclass(frozen=True)
@@ -195,9 +164,7 @@ def _find_time(names: tuple[str, ...]) -> str:
 def _time_factor(unit: str | None, column: str) -> float:
     if unit is None:
         return 1e-3 if column.lower().endswith("_ms") else 1.0
-    if unit not in TIME_UNITS:
-        raise ConfigError(f"unknown time unit {unit!r}; valid: {', '.join(TIME_UNITS)}")
-    return TIME_UNITS[unit]
+    return time_factor(unit)
 
 
 # -- the comparison --------------------------------------------------------------------------------

@@ -27,6 +27,7 @@ __all__ = [
     "Interpolation",
     "NameEnum",
     "ParametersPreset",
+    "Quantity",
     "TrajectoryName",
     "VelocitySource",
 ]
@@ -145,3 +146,12 @@ class Interpolation(NameEnum):
     """SciPy's `Akima1DInterpolator`: C¹, no overshoot at steps or corners."""
     LINEAR = "linear"
     """Straight lines: velocity constant between samples, acceleration zero (jumps at the samples)."""
+
+
+class Quantity(NameEnum):
+    """What `deltasim compare` compares."""
+
+    TORQUE = "torque"
+    """The shoulder torques (N·m at the shoulder, positive lifting the arm in deltasim's files)."""
+    ANGLE = "angle"
+    """The joint angles α (rad, positive downward in deltasim's files)."""

@@ -231,7 +231,7 @@ def test_the_import_walk_sees_every_spelling(tmp_path, monkeypatch):
 
 def test_exit_codes_are_the_documented_ones():
     assert {c.name: int(c) for c in ExitCode} == {
-        "OK": 0, "METRICS_DIFFER": 1, "INPUT": 2, "RUN_FAILED": 3, "INTERNAL": 70, "INTERRUPTED": 130, "PIPE_CLOSED": 141}
+        "OK": 0, "METRICS_DIFFER": 1, "INPUT": 2, "RUN_FAILED": 3, "AT_STOP": 4, "INTERNAL": 70, "INTERRUPTED": 130, "PIPE_CLOSED": 141}
 
 
 def test_version(capsys):
@@ -244,26 +244,26 @@ def test_version(capsys):
 @pytest.mark.parametrize("error", [ValueError("a bug's message"), KeyError("key"), OSError("not a user's file")])
 def test_a_bug_exits_70_in_one_line(monkeypatch, tmp_path, capsys, error):
     # a built-in exception from inside the library is a bug, even a ValueError or an OSError
-    import deltasim.trajectory
+    import deltasim.motion
 
     def broken(*args, **kwargs):
         raise error
 
     monkeypatch.delenv("DELTASIM_TRACEBACK", raising=False)
-    monkeypatch.setattr(deltasim.trajectory, "resolve_trajectory", broken)
+    monkeypatch.setattr(deltasim.motion, "resolve_motion", broken)
     assert main(["run", "--traj", "T1", "--out", str(tmp_path), "--quiet"]) == ExitCode.INTERNAL
     err = _one_line_error(capsys)
     assert err.startswith(f"deltasim: internal error: {type(error).__name__}") and "DELTASIM_TRACEBACK=1" in err
 
 
 def test_traceback_on_request(monkeypatch, tmp_path, capsys):
-    import deltasim.trajectory
+    import deltasim.motion
 
     def broken(*args, **kwargs):
         raise KeyError("where")
 
     monkeypatch.setenv("DELTASIM_TRACEBACK", "1")
-    monkeypatch.setattr(deltasim.trajectory, "resolve_trajectory", broken)
+    monkeypatch.setattr(deltasim.motion, "resolve_motion", broken)
     assert main(["run", "--traj", "T1", "--out", str(tmp_path), "--quiet"]) == ExitCode.INTERNAL
     err = capsys.readouterr().err
     assert "Traceback" in err and "def broken" not in err and "in broken" in err
@@ -293,12 +293,12 @@ def test_an_unwritable_output_file_is_a_user_error(tmp_path, capsys):
 
 
 def test_interrupt_exits_130_in_one_line(monkeypatch, tmp_path, capsys):
-    import deltasim.trajectory
+    import deltasim.motion
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(deltasim.trajectory, "resolve_trajectory", interrupted)
+    monkeypatch.setattr(deltasim.motion, "resolve_motion", interrupted)
     assert main(["run", "--traj", "T1", "--out", str(tmp_path), "--quiet"]) == ExitCode.INTERRUPTED
     assert "interrupted" in _one_line_error(capsys)
 

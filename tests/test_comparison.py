@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from deltasim.cli import ExitCode, main
-from deltasim.comparison import Series, SeriesOptions, acceleration_jumps, compare, read_series, unit_factor
+from deltasim.comparison import Series, SeriesOptions, acceleration_jumps, compare, read_series
 from deltasim.errors import ConfigError
+from deltasim.units import unit_factor
 
 SHORT = {"name": "short", "waypoints_mm": [[0, 0, 360], [0, 0, 450], [120, 60, 450], [0, 0, 400]], "speed_mm_s": 300, "blend_s": 0.15}
 

@@ -85,7 +85,6 @@ def test_first_stop_reports_the_stretch_and_its_depth():
     assert first_stop(KIN, p[[0, 4]]) is None
 
 
-@pytest.mark.slow(6)
 def test_a_run_riding_a_stop_warns_records_and_exits_4(tmp_path, capsys):
     path = tmp_path / "up_to_cone.json"
     path.write_text(json.dumps(UP_TO_CONE))

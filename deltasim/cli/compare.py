@@ -37,7 +37,8 @@ def _names(text: str) -> tuple[str, ...]:
 
 def add_parser(sub) -> None:
     """Register ``deltasim compare`` on the CLI's subparsers."""
-    from deltasim.comparison import TORQUE_UNITS, Quantity
+    from deltasim.names import Quantity
+    from deltasim.units import TORQUE_UNITS
 
     p = sub.add_parser("compare", help="compare torques (or joint angles) of two runs or simulators: RMS, difference, correlation, peaks, figure",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -51,13 +52,14 @@ def add_parser(sub) -> None:
         g.add_argument(f"--{side}-time-unit", metavar="UNIT", help="s or ms (default: ms if the column's name ends in _ms, else s)")
         g.add_argument(f"--{side}-unit", metavar="UNIT", help=f"the values' unit: {', '.join(TORQUE_UNITS)}, or rad, deg (default N*m, rad)")
         g.add_argument(f"--{side}-sign", type=_numbers(float), default=(1.0, 1.0, 1.0), metavar="S[,S,S]",
-                       help="1 or -1, all joints or each: -1 where its positive torque lowers the arm (deltasim's lifts it)")
+                       help="1 or -1, all joints or each: -1 where its positive torque lowers the arm (deltasim's lifts it) (default 1)")
         g.add_argument(f"--{side}-order", type=_numbers(int), default=(1, 2, 3), metavar="J,J,J",
                        help="which joint (1-3) each of its three columns is (default 1,2,3)")
         g.add_argument(f"--{side}-shift-ms", type=float, default=0.0, metavar="MS", help="added to its times (default 0)")
     p.add_argument("--dt-ms", type=float, metavar="MS", help="period of the common grid (default: the coarser side's sample period)")
     p.add_argument("--exclude-jumps", type=float, default=0.0, metavar="MS",
-                   help="leave out ±MS around every acceleration jump of the motion (from the side that has accelerations, or --jump-times)")
+                   help="leave out ±MS ms around every acceleration jump of the motion (from the side that has accelerations, or --jump-times) "
+                        "(default 0: none)")
     p.add_argument("--jump-times", type=lambda text: tuple(float(v) for v in text.split(",")), metavar="S,S,...",
                    help="the motion's acceleration jumps (s), for --exclude-jumps when neither side carries accelerations")
     p.add_argument("--out", type=path_type, default=Path("runs"), help="folder of the figure and the JSON (default %(default)s)")

@@ -23,7 +23,7 @@ def add_parser(sub) -> None:
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--traj", required=True, metavar="TRAJ",
                    help=f"{TrajectoryName.listing()}, a waypoint JSON file or a sampled trajectory FILE.csv|.json|.npz (docs/trajectories.md)")
-    p.add_argument("--payload-kg", type=float, default=0.0, metavar="KG", help="payload fixed under the platform (default 0)")
+    p.add_argument("--payload-kg", type=float, default=0.0, metavar="KG", help="payload fixed under the platform, kg (default 0 kg)")
     p.add_argument("--dt-ms", type=float, default=1.0, metavar="MS", help="sample period of the results (default %(default)s ms, the loop's)")
     p.add_argument("--exact", action="store_true",
                    help="MuJoCo at every sample (default: at knots every 10 mm of travel, splined; within 1e-5 of it)")
