@@ -352,7 +352,10 @@ def format_info(run) -> str:
     if run.end_time_s is not None:
         lines.append(f"end time:    {run.end_time_s:.3f} s (from the status record)")
     trajectory = meta.get("trajectory")
-    if isinstance(trajectory, dict):
+    if isinstance(trajectory, dict) and trajectory.get("kind") == "sampled":
+        lines.append(f"trajectory:  {trajectory.get('name', '?')} ({trajectory.get('samples', '?')} samples of {trajectory.get('space', '?')} "
+                     f"{trajectory.get('interpolation', '?')}-interpolated from {trajectory.get('file', '?')}, sha256 {str(trajectory.get('sha256', ''))[:16]})")
+    elif isinstance(trajectory, dict):
         waypoints = trajectory.get("waypoints_mm") or trajectory.get("waypoints_m") or []
         lines.append(f"trajectory:  {trajectory.get('name', '?')} ({len(waypoints)} waypoints)")
     for label, key in (("run", "run"), ("controller", "controller"), ("fopid D", "fopid_derivative"),
