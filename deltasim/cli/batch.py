@@ -70,7 +70,7 @@ def handle(args: argparse.Namespace) -> ExitCode:
     from deltasim.executors import make_executor
     from deltasim.kinematics import DeltaKinematics
     from deltasim.motion import resolve_motion
-    from deltasim.robot import robot_folder
+    from deltasim.robot.folder import robot_folder
 
     robot = robot_folder(args.robot)
     kinematics = DeltaKinematics(robot.geometry)  # named trajectories must fit this robot's workspace

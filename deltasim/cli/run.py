@@ -23,8 +23,7 @@ from deltasim.names import Condition, Controller, GainsPreset, ParametersPreset,
 def add_parser(sub) -> None:
     """Register ``deltasim run`` on the CLI's subparsers."""
     p = sub.add_parser("run", help="simulate one tracking run, log it to MCAP and print the paper's indexes")
-    p.add_argument("--traj", default=TrajectoryName.T1.value,
-                   help=f"{TrajectoryName.listing()}, a waypoint JSON file, or a sampled trajectory FILE.csv|.json|.npz "
+    p.add_argument("--traj", default=TrajectoryName.T1.value, help=f"{TrajectoryName.listing()}, a waypoint JSON file, or a sampled trajectory FILE.csv|.json|.npz "
                         "(a time series of joint angles or platform positions: docs/trajectories.md) (default %(default)s)")
     p.add_argument("--allow-stops", action="store_true", help="run a motion whose path reaches a mechanical stop (refused otherwise)")
     p.add_argument("--ctrl", default=Controller.FOPID.value, metavar="CTRL",
@@ -55,10 +54,11 @@ def handle(args: argparse.Namespace) -> ExitCode:
     from deltasim.control.plugins import ControllerSpec, parse_controller_args
     from deltasim.metrics import format_table, load_paper_results, paper_indexes
     from deltasim.motion import resolve_motion
-    from deltasim.plant import route_mujoco_warnings_to_logging
-    from deltasim.robot import robot_folder
-    from deltasim.runfiles import RunFiles, run_settings, simulate_into
-    from deltasim.simulate import RunConfig, plant_for
+    from deltasim.plant import plant_for, route_mujoco_warnings_to_logging
+    from deltasim.robot.folder import robot_folder
+    from deltasim.runconfig import RunConfig
+    from deltasim.runfiles import RunFiles
+    from deltasim.simulate import simulate_into
 
     route_mujoco_warnings_to_logging()
     ControllerSpec(args.ctrl).check()
@@ -71,7 +71,7 @@ def handle(args: argparse.Namespace) -> ExitCode:
         robot, trajectory=trajectory, controller=args.ctrl, gains_source=args.gains, parameters_source=model_default(args, robot),
         scenario=scenario, seed=args.seed, fopid_derivative=args.fopid_derivative, controller_args=args.ctrl_args,
     )
-    settings = run_settings(config, plant)
+    settings = config.settings(plant)
     files = RunFiles(output_folder(args.out), config.run_name)
     progress = progress_bar(config.run_name, not args.quiet and sys.stderr.isatty())
     with files.lock():
@@ -95,9 +95,9 @@ def handle(args: argparse.Namespace) -> ExitCode:
         for path in figures:
             print(f"figure:  {path}")
     if result.stop_details:
-        sys.stdout.flush()
         from deltasim.simulate import describe_stops
 
+        sys.stdout.flush()
         print(f"deltasim: warning: {config.run_name} rode a mechanical stop: {describe_stops(result.stop_details)}; "
               f"its torques are not the motion's (exit status {ExitCode.AT_STOP:d})", file=sys.stderr)
         return ExitCode.AT_STOP

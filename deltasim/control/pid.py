@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from deltasim.control.fractional import DiscreteStateSpace, StateSpaceBank, integrator_ss
-from deltasim.control.gains import IOPIDGains
+from deltasim.control.gain_sets import IOPIDGains
 from deltasim.errors import ConfigError
 
 __all__ = ["IOPIDController", "LinearOuterLoop"]
