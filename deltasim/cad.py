@@ -5,7 +5,7 @@ the platform as CAD exports, each in its own CAD frame and unit, with the points
 
 * arm: two points on the shoulder axis and the two elbow ball centres (where the rods hang);
 * rod: its two ball centres, the elbow end first;
-* platform: its six ball centres, two per chain, chains in the order of their angles φ_i.
+* platform: its six ball centres, two per chain, chain 1, 2, 3 (whatever their angles φ_i).
 
 From those points come the link frames the generated model uses (`deltasim.modelgen`: the arm's
 x from the shoulder axis to the elbow and y along the hinge, the rod's z from ball to ball, the
@@ -183,10 +183,13 @@ def _circumcentre(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
 def platform_frame(source: LinkSource, chain_angles_deg, tolerance_m: float) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
     """(origin, rotation CAD ← link, r, widths (3,)) of the platform from its six ball centres (m).
 
-    The pairs' midpoints lie on a circle: its centre is the origin, its radius r, its normal by
-    the right-hand rule of the chain order is z (down, along gravity), and x is turned so that
-    chain 1's midpoint lies at φ_1. The other chains must lie at their φ_i, each pair across its
-    radius (parallel to its shoulder axis) and in the plane, all within the tolerance.
+    The pairs' midpoints lie on a circle: its centre is the origin, its radius r, its normal z
+    (down, along gravity) the side from which the chains, in their order, turn as their angles
+    φ_i do (counter-clockwise about z where the angles increase: 0, 120, 240; clockwise where
+    they decrease: 0, 240, 120), and x is turned so that chain 1's midpoint lies at φ_1. The
+    other chains must lie at their φ_i, each pair across its radius (parallel to its shoulder
+    axis) and in the plane, all within the tolerance. So the chains are listed as a dimensions
+    description numbers them, in any order of angles.
     """
     name = source.file
     balls = source.points["balls"] * UNITS_M[source.unit]
@@ -196,12 +199,13 @@ def platform_frame(source: LinkSource, chain_angles_deg, tolerance_m: float) -> 
     scale = max(float(np.linalg.norm(mids[1] - mids[0])), float(np.linalg.norm(mids[2] - mids[0])), tolerance_m)
     if not np.linalg.norm(normal) > tolerance_m * scale:
         raise GeometryError(f"{name}: the three ball pairs' midpoints are in a line: they do not place a platform")
-    z = normal / np.linalg.norm(normal)
+    phi = np.radians(np.asarray(chain_angles_deg, float))
+    turn = float(np.sum(np.sin(np.roll(phi, -1) - phi)))  # > 0: the chains' angles go counter-clockwise about Σ's z
+    z = (normal if turn >= 0 else -normal) / np.linalg.norm(normal)
     centre = _circumcentre(*mids)
     radius = float(np.linalg.norm(mids[0] - centre))
     if not radius > tolerance_m:
         raise GeometryError(f"{name}: the ball pairs' midpoints coincide: the platform radius r would be 0")
-    phi = np.radians(np.asarray(chain_angles_deg, float))
     u1 = (mids[0] - centre) / radius
     v1 = np.cross(z, u1)
     x = math.cos(phi[0]) * u1 - math.sin(phi[0]) * v1
@@ -214,7 +218,7 @@ def platform_frame(source: LinkSource, chain_angles_deg, tolerance_m: float) -> 
         if abs(math.radians(off)) * radius > tolerance_m:
             raise GeometryError(f"{name}: chain {i + 1}'s ball pair lies at {math.degrees(phi[i]) + off:.3f} deg, not at its chain angle "
                                 f"{math.degrees(phi[i]):g} deg ({abs(math.radians(off)) * radius * 1e3:.3g} mm off, tolerance {tolerance_m * 1e3:g} mm); "
-                                "list the pairs in the order of the chain angles (counter-clockwise seen from below)")
+                                "list the pairs chain by chain, chain i's at chain_angles_deg[i]")
         across = rot.T @ (pairs[i, 1] - pairs[i, 0])
         tangent = np.array([-math.sin(phi[i]), math.cos(phi[i]), 0.0])
         widths[i] = abs(float(np.dot(across, tangent)))

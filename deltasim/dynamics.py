@@ -33,7 +33,7 @@ import numpy as np
 
 from deltasim.config import read_json_file
 from deltasim.errors import ConfigError
-from deltasim.geometry import GRAVITY_M_S2, DeltaGeometry
+from deltasim.geometry import DeltaGeometry
 from deltasim.kinematics import DeltaKinematics
 from deltasim.names import Controller, DynamicModel, ParametersPreset
 from deltasim.resources import data_path
@@ -236,6 +236,7 @@ class PhysicalModel:
 
     def __init__(self, geometry: DeltaGeometry, friction: bool = False):
         self.kinematics = DeltaKinematics(geometry)
+        self.gravity_m_s2 = geometry.gravity_m_s2
         self.friction = friction
         self.parameter_names = PHYSICAL_PARAMETER_NAMES + ((FRICTION_PARAMETER_NAME,) if friction else ())
 
@@ -249,7 +250,7 @@ class PhysicalModel:
         alpha = np.asarray(alpha_rad, float)
         k = self.kinematics
         d = p[..., None, :] - k.sphere_centres(alpha)
-        rhs = np.asarray(acceleration_m_s2, float) - GRAVITY_M_S2 * _Z
+        rhs = np.asarray(acceleration_m_s2, float) - self.gravity_m_s2 * _Z
         lam = np.linalg.solve(2.0 * np.swapaxes(d, -1, -2), rhs[..., None])[..., 0]
         return -2.0 * lam * np.sum(d * k.sphere_centres_dalpha(alpha), axis=-1)
 
@@ -285,14 +286,14 @@ class PhysicalModel:
             raise ConfigError(f"physical model: I = {float(theta[0]):.4g} kg·m² and M = {float(theta[2]):.4g} kg must be positive to simulate it")
         return ForwardDynamics(self, theta, geometry or self.kinematics.geometry)
 
-    @staticmethod
-    def _joint_acceleration(theta, terms, alpha_dot, torque) -> list[float]:
+    def _joint_acceleration(self, theta, terms, alpha_dot, torque) -> list[float]:
         _p, _d, dinv, b, c, ca, _sa = terms
+        gravity_m_s2 = self.gravity_m_s2
         inertia, gravity, mass = theta[0], theta[1], theta[2]
         q = [[sum(dinv[k][i] * dinv[k][j] for k in range(3)) for j in range(3)] for i in range(3)]  # (D Dᵀ)⁻¹ = D⁻ᵀ D⁻¹
         qc = [q[i][0] * c[0] + q[i][1] * c[1] + q[i][2] * c[2] for i in range(3)]
         h = [[mass * b[i] * q[i][j] * b[j] + (inertia if i == j else 0.0) for j in range(3)] for i in range(3)]
-        rhs = [gravity * ca[i] - mass * b[i] * (qc[i] - GRAVITY_M_S2 * dinv[2][i]) - torque[i] for i in range(3)]
+        rhs = [gravity * ca[i] - mass * b[i] * (qc[i] - gravity_m_s2 * dinv[2][i]) - torque[i] for i in range(3)]
         if len(theta) > 3:
             rhs = [rhs[i] - theta[3] * alpha_dot[i] for i in range(3)]
         return _solve3(h, rhs)
@@ -425,16 +426,24 @@ class LumpedParameters:
 
 def lumped_parameters_from(g: DeltaGeometry, links: dict[str, MassProperties]) -> LumpedParameters:
     """θ1, θ5 and the effective platform mass from the links' mass properties (arm frame: x to the
-    elbow, y along the hinge axis; keys ``arm``, ``rod``, ``platform``)."""
+    elbow, y along the hinge axis; rod frame: z from the elbow ball to the platform ball; keys
+    ``arm``, ``rod``, ``platform``).
+
+    Each rod is lumped at its two ends in proportion to where its centre of mass lies, m (1 − c/L_b)
+    at the elbow and m c/L_b at the platform: exact for its gravity and its ends' translations (half
+    and half for a rod whose centre of mass is at its middle, the paper's m_b at each end).
+    """
     arm = links["arm"]
     com = np.array(arm.com_m)
     iyy = arm.inertia_kgm2[1]
     # Inertia about the hinge axis (body y through the origin): I_yy(COM) + m (x_c² + z_c²).
     i_arm = iyy + arm.mass_kg * (com[0] ** 2 + com[2] ** 2)
-    m_b = links["rod"].mass_kg
+    rod = links["rod"]
+    bottom = min(1.0, max(0.0, rod.com_m[2] / g.forearm_length_m)) if rod.mass_kg > 0 else 0.5
+    elbow_share, platform_share = 2 * rod.mass_kg * (1.0 - bottom), 2 * rod.mass_kg * bottom  # a forearm is two rods
     return LumpedParameters(
-        arm_inertia_kgm2=float(g.reflected_motor_inertia_kgm2 + i_arm + m_b * g.arm_length_m**2),
-        arm_gravity_moment_nm=float((arm.mass_kg * com[0] + m_b * g.arm_length_m) * GRAVITY_M_S2),
-        platform_effective_mass_kg=links["platform"].mass_kg + 3 * m_b,
-        forearm_end_mass_kg=m_b,
+        arm_inertia_kgm2=float(g.reflected_motor_inertia_kgm2 + i_arm + elbow_share * g.arm_length_m**2),
+        arm_gravity_moment_nm=float((arm.mass_kg * com[0] + elbow_share * g.arm_length_m) * g.gravity_m_s2),
+        platform_effective_mass_kg=links["platform"].mass_kg + 3 * platform_share,
+        forearm_end_mass_kg=rod.mass_kg,
     )

@@ -28,7 +28,8 @@ from deltasim.config import dataclass_kwargs
 from deltasim.errors import GeometryError
 
 GRAVITY_M_S2 = 9.81
-"""Gravitational acceleration used everywhere (MuJoCo's default |g|)."""
+"""The default gravitational acceleration (MuJoCo's default |g|); a robot states its own in
+`DeltaGeometry.gravity_m_s2` (ADAMS' default is 9.80665)."""
 
 
 @dataclass(frozen=True)
@@ -59,7 +60,8 @@ class DeltaGeometry:
     arm_mass_kg: float = 0.0858
     """m_a: one arm's mass (beam + elbow bar); chosen with the rod mass so that θ5 = 0.2534 N·m."""
     rod_mass_kg: float = 0.045
-    """Mass of one forearm rod (a forearm has two); a 8 mm carbon rod of 0.56 m."""
+    """Mass of one forearm rod (a forearm has two); a 8 mm carbon rod of 0.56 m. May be 0 (a
+    massless rod: `deltasim.robot.links` says how MuJoCo is given one)."""
     platform_mass_kg: float = 1.865
     """m_mp: mobile platform mass; with the rods' platform-side halves it makes 2.0 kg, which gives
     the authors' holding torque at home (1.95 N·m) and RMS gravity torques of 2.1-2.8 N·m along T3."""
@@ -91,6 +93,8 @@ class DeltaGeometry:
     home_position_m: tuple[float, float, float] = (0.0, 0.0, 0.360)
     """Home pose of the platform in Σ (m): the model's ``home`` keyframe and the plant's rest pose.
     The authors' planner starts and ends there: (0, 0, 360) mm."""
+    gravity_m_s2: float = GRAVITY_M_S2
+    """|g|, along Σ's z: the model's gravity and the physical model's (ADAMS uses 9.80665)."""
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -104,17 +108,17 @@ class DeltaGeometry:
             "forearm_length_m": self.forearm_length_m,
             "parallelogram_width_m": self.parallelogram_width_m,
             "arm_mass_kg": self.arm_mass_kg,
-            "rod_mass_kg": self.rod_mass_kg,
             "platform_mass_kg": self.platform_mass_kg,
             "gear_ratio": self.gear_ratio,
             "rod_radius_m": self.rod_radius_m,
             "platform_thickness_m": self.platform_thickness_m,
             "base_height_m": self.base_height_m,
+            "gravity_m_s2": self.gravity_m_s2,
         }
         for name, value in positive.items():
             if not (math.isfinite(value) and value > 0):
                 raise GeometryError(f"geometry: {name} must be a positive finite number, got {value!r}")
-        for name in ("platform_radius_m", "motor_inertia_kgm2", "joint_damping_nms"):
+        for name in ("platform_radius_m", "motor_inertia_kgm2", "joint_damping_nms", "rod_mass_kg"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise GeometryError(f"geometry: {name} must be >= 0, got {value!r}")
@@ -179,8 +183,12 @@ class DeltaGeometry:
 
     # -- configuration as data ----------------------------------------------------------------
     def to_dict(self) -> dict:
-        """Plain-JSON form (tuples become lists)."""
-        return dataclasses.asdict(self)
+        """Plain-JSON form (tuples become lists). `gravity_m_s2` is left out at its default, 9.81: robot
+        folders, logs and run settings written before it was a field stay the same robot and run."""
+        document = dataclasses.asdict(self)
+        if document["gravity_m_s2"] == GRAVITY_M_S2:
+            del document["gravity_m_s2"]
+        return document
 
     @classmethod
     def from_dict(cls, data: dict) -> DeltaGeometry:

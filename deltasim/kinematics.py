@@ -231,6 +231,17 @@ class DeltaKinematics:
         along_z = -s * (rod[..., 0] * self._cos_phi + rod[..., 1] * self._sin_phi) + c * rod[..., 2]
         return np.arccos(np.clip(along_z / np.linalg.norm(rod, axis=-1), -1.0, 1.0))
 
+    def stop_excess_deg(self, position_m, alpha_rad=None) -> np.ndarray:
+        """How far (deg) poses (..., 3) are beyond each mechanical stop of the geometry, (..., 6): the
+        shoulders 1-3 beyond `shoulder_range_deg`, then the rods of chains 1-3 beyond `ball_cone_deg`;
+        <= 0 where a pose is within them."""
+        p = np.asarray(position_m, float)
+        alpha = self.inverse(p, check=False) if alpha_rad is None else np.asarray(alpha_rad, float)
+        degrees = np.degrees(alpha)
+        low, high = self.geometry.shoulder_range_deg
+        cone = np.degrees(self.rod_angles_rad(p, alpha)) - self.geometry.ball_cone_deg
+        return np.concatenate([np.maximum(low - degrees, degrees - high), cone], axis=-1)
+
     def condition_number(self, position_m, alpha_rad=None) -> np.ndarray:
         """2-norm condition number of J at p (computed from IK if α is not given)."""
         if alpha_rad is None:

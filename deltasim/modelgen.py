@@ -28,7 +28,6 @@ from deltasim.dynamics import LumpedParameters, MassProperties, lumped_parameter
 from deltasim.errors import GeometryError
 from deltasim.geometry import (
     BASE_QUAT_WORLD,
-    GRAVITY_M_S2,
     DeltaGeometry,
     base_to_world,
 )
@@ -153,10 +152,12 @@ def _quat_from_matrix(rot: np.ndarray) -> np.ndarray:
     return q
 
 
-def robot_xml(g: DeltaGeometry, meshes: dict[str, trimesh.Trimesh] | None = None, name: str = "delta") -> str:
+def robot_xml(g: DeltaGeometry, meshes: dict[str, trimesh.Trimesh] | None = None, name: str = "delta",
+              inertials: dict[str, MassProperties] | None = None) -> str:
     """MJCF text of the robot (`delta.xml`) named `name`, its links' inertials from `meshes`
-    (each in its body frame; default `link_meshes`, the shapes generated from the dimensions)."""
-    props = link_mass_properties(g, meshes)
+    (each in its body frame; default `link_meshes`, the shapes generated from the dimensions), or
+    `inertials` where given (a description's stated mass properties: `deltasim.robot.links`)."""
+    props = {**link_mass_properties(g, meshes), **(inertials or {})}
     lp = lumped_parameters_from(g, props)
     home = home_position_m(g)
     qpos_home = closed_chain_qpos(g, home)
@@ -169,7 +170,7 @@ def robot_xml(g: DeltaGeometry, meshes: dict[str, trimesh.Trimesh] | None = None
     add(f"       Lumped parameters from the meshes: theta1 = {lp.arm_inertia_kgm2:.5f} kg m^2,"
         f" theta5 = {lp.arm_gravity_moment_nm:.5f} N m, m_mp + 3 m_b = {lp.platform_effective_mass_kg:.4f} kg. -->")
     add('  <compiler angle="radian" meshdir="assets" autolimits="true"/>')
-    add(f'  <option timestep="{_f(TIMESTEP_S)}" solver="Newton" integrator="implicitfast" iterations="50" tolerance="1e-10" gravity="0 0 {_f(-GRAVITY_M_S2)}"/>')
+    add(f'  <option timestep="{_f(TIMESTEP_S)}" solver="Newton" integrator="implicitfast" iterations="50" tolerance="1e-10" gravity="0 0 {_f(-g.gravity_m_s2)}"/>')
     add("  <default>")
     add('    <default class="delta">')
     add('      <geom contype="0" conaffinity="0" density="0"/>')
@@ -285,11 +286,13 @@ SCENE_XML = """<mujoco model="delta scene">
 """
 
 
-def model_files(g: DeltaGeometry, meshes: dict[str, trimesh.Trimesh] | None = None, name: str = "delta") -> dict[str, bytes]:
+def model_files(g: DeltaGeometry, meshes: dict[str, trimesh.Trimesh] | None = None, name: str = "delta",
+                inertials: dict[str, MassProperties] | None = None) -> dict[str, bytes]:
     """The model's files by path relative to its folder: ``assets/*.stl``, ``delta.xml``, ``scene.xml``.
 
     `meshes` are the moving links' meshes in their body frames (``arm``, ``rod``, ``platform``;
-    a ``base`` is generated if absent); default `link_meshes`.
+    a ``base`` is generated if absent); default `link_meshes`. `inertials` replace the meshes'
+    mass properties of the links it names (the shapes stay the visuals).
     """
     generated = link_meshes(g)
     shapes = generated if meshes is None else {"base": generated["base"], **meshes}
@@ -298,7 +301,7 @@ def model_files(g: DeltaGeometry, meshes: dict[str, trimesh.Trimesh] | None = No
         stl = shapes[asset].export(file_type="stl")
         assert isinstance(stl, bytes)  # binary STL
         files[f"assets/{asset}.stl"] = stl
-    files["delta.xml"] = robot_xml(g, meshes, name).encode()
+    files["delta.xml"] = robot_xml(g, meshes, name, inertials).encode()
     files["scene.xml"] = SCENE_XML.encode()
     return files
 

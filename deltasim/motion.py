@@ -153,24 +153,12 @@ class StopHit:
                 f"{self.limit_deg:g} deg cone (ball_cone_deg)")
 
 
-def stop_excess_deg(kinematics: DeltaKinematics, position_m: np.ndarray, alpha_rad: np.ndarray | None = None) -> np.ndarray:
-    """How far (deg) each pose (N, 3) is beyond each stop, (N, 6): shoulders 1-3, then rod cones 1-3; <= 0 inside."""
-    g = kinematics.geometry
-    p = np.asarray(position_m, float).reshape(-1, 3)
-    alpha = kinematics.inverse(p, check=False) if alpha_rad is None else np.asarray(alpha_rad, float).reshape(-1, 3)
-    degrees = np.degrees(alpha)
-    low, high = g.shoulder_range_deg
-    shoulder = np.maximum(low - degrees, degrees - high)
-    cone = np.degrees(kinematics.rod_angles_rad(p, alpha)) - g.ball_cone_deg
-    return np.concatenate([shoulder, cone], axis=1)
-
-
 def first_stop(kinematics: DeltaKinematics, position_m: np.ndarray, alpha_rad: np.ndarray | None = None) -> StopHit | None:
     """The first pose of a path (N, 3) beyond a mechanical stop, with that stretch's extent and depth; None if none is."""
     g = kinematics.geometry
     p = np.asarray(position_m, float).reshape(-1, 3)
     alpha = kinematics.inverse(p, check=False) if alpha_rad is None else np.asarray(alpha_rad, float).reshape(-1, 3)
-    excess = stop_excess_deg(kinematics, p, alpha)
+    excess = kinematics.stop_excess_deg(p, alpha)
     beyond = excess > 0
     if not beyond.any():
         return None
@@ -189,4 +177,4 @@ def first_stop(kinematics: DeltaKinematics, position_m: np.ndarray, alpha_rad: n
                    float(excess[deepest, which]))
 
 
-__all__ = ["Motion", "SampledTrajectory", "StopHit", "check_motion", "first_stop", "resolve_motion", "stop_excess_deg"]
+__all__ = ["Motion", "SampledTrajectory", "StopHit", "check_motion", "first_stop", "resolve_motion"]

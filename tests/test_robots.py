@@ -172,7 +172,8 @@ def test_lumped_parameters_of_the_primitive_robot(primitive_robot):
     # rel 1e-6: the STL's float32 vertices (the placement itself is exact to 1e-12)
     assert lp.arm_inertia_kgm2 == pytest.approx(theta1, rel=1e-6)
     assert lp.arm_gravity_moment_nm == pytest.approx((m_a * x_c + m_b * la) * GRAVITY_M_S2, rel=1e-6)
-    assert lp.platform_effective_mass_kg == pytest.approx(MASSES_KG["platform"] + 3 * m_b, rel=1e-9)
+    # the rods are lumped at their ends as their centre of mass divides them: at the middle, to the STL's float32
+    assert lp.platform_effective_mass_kg == pytest.approx(MASSES_KG["platform"] + 3 * m_b, rel=1e-6)
 
 
 def test_density_gives_the_mass(tmp_path):
@@ -293,9 +294,11 @@ BAD_DIMENSIONS = [
     ("home outside the axis' range", {"home_position_m": [0.0, 0.0, 0.52]}, r"outside the workspace: .*on the axis the robot works from z = 534\.4 to 1474\.2 mm"),
     ("home at a singularity", {"home_position_m": [0.95, 0.0, 0.8]}, r"cannot be the home: .* too close to a singularity: Jacobian condition number 120"),
     ("home above the base", {"home_position_m": [0.0, 0.0, -0.1]}, r"not below the base plane"),
-    ("home beyond a shoulder stop", {"shoulder_range_deg": [10.0, 100.0]}, r"shoulder 1 is at -?\d+\.\d deg there, outside its mechanical stops \[10, 100\] deg"),
-    ("home beyond the ball cone", {"ball_cone_deg": 20.0}, r"chain 1's rods lean \d+\.\d deg from the arm's z axis there, outside their ball joints' 20 deg cone"),
-    ("zero mass", {"rod_mass_kg": 0.0}, r"rod_mass_kg must be a positive finite number, got 0"),
+    ("home beyond a shoulder stop", {"shoulder_range_deg": [10.0, 100.0], "home_position_m": [0.0, 0.0, 0.76]},
+     r"shoulder 1 is at -?\d+\.\d deg there, outside its mechanical stops \[10, 100\] deg .*; a home that passes: \(0, 0, 845\) mm"),
+    ("home beyond the ball cone", {"ball_cone_deg": 20.0, "home_position_m": [0.0, 0.0, 0.9]},
+     r"chain 1's rods lean 26\.3 deg from the arm's z axis there, outside their ball joints' 20 deg cone .*; a home that passes: \(0, 0, 952\) mm"),
+    ("zero mass", {"arm_mass_kg": 0.0}, r"arm_mass_kg must be a positive finite number, got 0"),
     ("negative mass", {"platform_mass_kg": -1.0}, r"platform_mass_kg must be a positive finite number, got -1"),
     ("gear of zero", {"gear_ratio": 0}, r"gear_ratio must be a positive finite number, got 0"),
     ("millimetres for metres", {"arm_length_m": 450.0, "forearm_length_m": 1050.0}, r"arm_length_m = 450 m is outside 0\.001-10 m: is the unit right"),

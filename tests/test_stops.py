@@ -17,7 +17,6 @@ from deltasim.geometry import PAPER_GEOMETRY
 from deltasim.kinematics import DeltaKinematics, closed_chain_qpos
 from deltasim.motion import check_motion, first_stop
 from deltasim.names import TrajectoryName
-from deltasim.robot import ball_angles_deg
 from deltasim.sampled import sampled_from_columns
 from deltasim.trajectory import named_trajectory, trajectory_from_dict
 
@@ -39,7 +38,6 @@ def test_rod_angles_are_the_ball_joints_angles():
         qpos = closed_chain_qpos(PAPER_GEOMETRY, p)
         quaternions = [qpos[1 + 9 * i: 5 + 9 * i] for i in range(3)]  # shoulder, rod a (4), rod b (4) per chain
         assert np.allclose([math.degrees(2 * math.acos(min(1.0, abs(q[0])))) for q in quaternions], row, atol=1e-6)
-        assert np.allclose(ball_angles_deg(PAPER_GEOMETRY, p), row, atol=1e-9)
 
 
 def test_the_papers_trajectories_reach_no_stop():

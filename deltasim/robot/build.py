@@ -86,13 +86,15 @@ def build_robot_files(description: RobotDescription, scratch: str | os.PathLike)
     g = description.geometry
     meshes = description.meshes()
     from deltasim.dynamics import MassProperties, lumped_parameters_from
+    from deltasim.robot.links import resolve_links
 
-    files = modelgen.model_files(g, meshes, description.name)
+    resolved = resolve_links(g, description.link_specs or {}, modelgen.link_mass_properties(g, meshes))
+    files = modelgen.model_files(g, meshes, description.name, resolved.inertials)
     # the mass properties as the MJCF states them (9 significant digits), and the lumped parameters
     # from those: what run time reads back from the compiled model
     links = {kind: MassProperties(modelgen.as_written(p.mass_kg), tuple(modelgen.as_written(v) for v in p.com_m),  # type: ignore[arg-type]
                                   tuple(modelgen.as_written(v) for v in p.inertia_kgm2))  # type: ignore[arg-type]
-             for kind, p in modelgen.link_mass_properties(g, meshes).items()}
+             for kind, p in resolved.inertials.items()}
     lumped = lumped_parameters_from(g, links)
     scratch = Path(scratch)
     for name, content in files.items():
@@ -107,7 +109,7 @@ def build_robot_files(description: RobotDescription, scratch: str | os.PathLike)
     holding = HoldingTorque((float(home[0]), float(home[1]), float(home[2])), (float(tau[0]), float(tau[1]), float(tau[2])), closure)
     identity = _identity(description, links, lumped, files)
     files[IDENTITY_FILE] = (_json_text(identity) + "\n").encode()
-    files[README_FILE] = readme_text(description, identity, links, lumped, holding, workspace_envelope(g)).encode()
+    files[README_FILE] = readme_text(description, identity, links, lumped, holding, workspace_envelope(g), resolved.notes).encode()
     return files
 
 

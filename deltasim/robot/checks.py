@@ -4,14 +4,13 @@ the base, a home pose inside it, within the shoulders' stops and the rods' ball 
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 
 from deltasim.errors import GeometryError, WorkspaceError
 from deltasim.geometry import DeltaGeometry
-from deltasim.kinematics import DeltaKinematics, arm_rotation, format_mm
-from deltasim.robot.workspace import axis_range_m, no_workspace_message
+from deltasim.kinematics import DeltaKinematics, format_mm
+from deltasim.robot.workspace import axis_range_m, no_workspace_message, passing_home_hint
 
 LENGTH_RANGE_M = (0.001, 10.0)
 """Dimensions outside this range are a wrong unit, not a delta."""
@@ -61,28 +60,20 @@ def validate_geometry(g: DeltaGeometry) -> None:
         alpha = kin.inverse(home, check=True)
     except WorkspaceError as exc:
         raise GeometryError(f"home pose {format_mm(home)} cannot be the home: {exc} "
-                            f"(on the axis the robot works from z = {span[0] * 1e3:.1f} to {span[1] * 1e3:.1f} mm)") from None
+                            f"(on the axis the robot works from z = {span[0] * 1e3:.1f} to {span[1] * 1e3:.1f} mm){passing_home_hint(g, kin)}") from None
     lo, hi = g.shoulder_range_deg
     for i, a in enumerate(np.degrees(alpha)):
         if not lo <= a <= hi:
             raise GeometryError(f"home pose {format_mm(home)} cannot be the home: shoulder {i + 1} is at {a:.1f} deg there, "
-                                f"outside its mechanical stops [{lo:g}, {hi:g}] deg (shoulder_range_deg)")
+                                f"outside its mechanical stops [{lo:g}, {hi:g}] deg (shoulder_range_deg){passing_home_hint(g, kin)}")
     for i, angle in enumerate(ball_angles_deg(g, home, kin)):
         if angle > g.ball_cone_deg:
             raise GeometryError(f"home pose {format_mm(home)} cannot be the home: chain {i + 1}'s rods lean {angle:.1f} deg from the arm's "
-                                f"z axis there, outside their ball joints' {g.ball_cone_deg:g} deg cone (ball_cone_deg)")
+                                f"z axis there, outside their ball joints' {g.ball_cone_deg:g} deg cone (ball_cone_deg){passing_home_hint(g, kin)}")
 
 
 def ball_angles_deg(g: DeltaGeometry, position_m: np.ndarray, kinematics: DeltaKinematics | None = None) -> np.ndarray:
     """Angle (deg) of each chain's rods from its arm's z axis at platform position p: what the
-    rod ball joints' cone (`DeltaGeometry.ball_cone_deg`) limits; shape (3,)."""
+    rod ball joints' cone (`DeltaGeometry.ball_cone_deg`) limits; shape (3,) (`DeltaKinematics.rod_angles_rad`)."""
     kin = kinematics or DeltaKinematics(g)
-    p = np.asarray(position_m, float)
-    alpha = kin.inverse(p, check=False)
-    angles = np.empty(3)
-    for i in range(3):
-        rot = arm_rotation(g, i, float(alpha[i]))
-        u = g.radial_unit(i)
-        rod = rot.T @ (p + g.platform_radius_m * u - (g.base_radius_m * u + g.arm_length_m * rot[:, 0]))
-        angles[i] = math.degrees(math.acos(max(-1.0, min(1.0, rod[2] / float(np.linalg.norm(rod))))))
-    return angles
+    return np.degrees(kin.rod_angles_rad(np.asarray(position_m, float)))

@@ -22,6 +22,7 @@ from deltasim.config import read_capped
 from deltasim.errors import GeometryError
 from deltasim.geometry import PAPER_GEOMETRY, DeltaGeometry
 from deltasim.robot.checks import DIMENSION_FIELDS, MASS_FIELDS, check_plausible, validate_geometry
+from deltasim.robot.links import LinkSpec, parse_links
 from deltasim.robot.workspace import derived_home_m
 
 if TYPE_CHECKING:  # build time only: trimesh
@@ -77,6 +78,9 @@ class RobotDescription:
     records as its source."""
     origin: str = "a dimensions description"
     """Where it came from, for the README."""
+    link_specs: dict[str, LinkSpec] | None = None
+    """A dimensions description's stated link mass properties (its ``links`` section:
+    `deltasim.robot.links`), their own masses resolved; None: the generated shapes' at the geometry's masses."""
 
     @property
     def kind(self) -> str:
@@ -168,9 +172,11 @@ def description_from_document(document: Any, folder: str | os.PathLike, default_
                                 "a bare `DeltaGeometry` file (its missing fields the authors')")
     if document["format"] != DESCRIPTION_FORMAT:
         raise GeometryError(f"format {document['format']!r} is not {DESCRIPTION_FORMAT!r}")
-    unknown = sorted(set(document) - {"format", "name", "notes", "geometry", "meshes"})
+    unknown = sorted(set(document) - {"format", "name", "notes", "geometry", "meshes", "links"})
     if unknown:
-        raise GeometryError(f"unknown key(s) {unknown}; valid: format, name, notes, geometry, meshes (and '_' comments)")
+        raise GeometryError(f"unknown key(s) {unknown}; valid: format, name, notes, geometry, meshes, links (and '_' comments)")
+    if "meshes" in document and "links" in document:
+        raise GeometryError("'links' is for a dimensions description: a CAD description's masses and inertias come from its meshes")
     name = document.get("name")
     if not (isinstance(name, str) and NAME_PATTERN.fullmatch(name)):
         raise GeometryError(f"'name' must be 1-64 letters, digits, '_', '-' or '.', starting with a letter or digit, got {name!r}")
@@ -200,10 +206,24 @@ def description_from_document(document: Any, folder: str | os.PathLike, default_
         links, dims = _place_meshes(document["meshes"], folder, tuple(fields.get("chain_angles_deg", DEFAULT_CHAIN_ANGLES_DEG)))
         fields.update(dataclasses.asdict(dims))
         fields.update({f"{kind}_mass_kg": link.mass_kg for kind, link in links.items()})
-    else:
+    link_specs = None
+    if "links" not in document and "meshes" not in document:
         missing = [f for f in REQUIRED_FIELDS if f not in fields]
         if missing:
             raise GeometryError(f"geometry: missing {missing} (a description states every dimension, mass and the motor inertia: docs/robots.md)")
+    elif "links" in document:
+        link_specs = {}
+        for kind, spec in parse_links(document["links"]).items():
+            key = f"{kind}_mass_kg"
+            if spec.mass_kg is not None and key in fields:
+                raise GeometryError(f"geometry.{key} and links.{kind}.mass_kg both state the {kind}'s own mass: give it once")
+            own = spec.mass_kg if spec.mass_kg is not None else float(fields.get(key, 0.0))
+            link_specs[kind] = dataclasses.replace(spec, mass_kg=own)
+            fields[key] = link_specs[kind].total_mass_kg  # what the geometry records: the link's whole mass
+        missing = [f for f in REQUIRED_FIELDS if f not in fields]
+        if missing:
+            raise GeometryError(f"geometry: missing {missing} (a description states every dimension, each link's mass (here or in "
+                                "'links') and the motor inertia: docs/robots.md)")
     check_plausible(fields)
     fields.setdefault("base_height_m", max(1.0, round(fields["arm_length_m"] + fields["forearm_length_m"] + 0.1, 1)))
     geometry = DeltaGeometry.from_dict(fields)
@@ -211,7 +231,7 @@ def description_from_document(document: Any, folder: str | os.PathLike, default_
         geometry = dataclasses.replace(geometry, home_position_m=derived_home_m(geometry))
     validate_geometry(geometry)
     origin = "a CAD description (link meshes placed by their declared points)" if links is not None else "a dimensions description"
-    return RobotDescription(name, geometry, links, notes, document, origin)
+    return RobotDescription(name, geometry, links, notes, document, origin, link_specs)
 
 
 def _place_meshes(section: Any, folder: Path, chain_angles_deg: tuple) -> tuple[dict[str, PlacedLink], Any]:

@@ -8,7 +8,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from deltasim.geometry import GRAVITY_M_S2
 from deltasim.kinematics import DEFAULT_MIN_CHAIN_MARGIN, DeltaKinematics
 from deltasim.robot.checks import ball_angles_deg
 from deltasim.robot.workspace import SINGULARITY_DIRECTIONS, WorkspaceEnvelope
@@ -42,8 +41,9 @@ def _g(v: float, digits: int = 5) -> str:
 
 
 def readme_text(description: RobotDescription, identity: dict, links: dict[str, MassProperties], lumped: LumpedParameters,
-                holding: HoldingTorque, envelope: WorkspaceEnvelope) -> str:
-    """The robot folder's README: what it holds, every derived number, and the model's conventions."""
+                holding: HoldingTorque, envelope: WorkspaceEnvelope, link_notes: tuple[str, ...] | list[str] = ()) -> str:
+    """The robot folder's README: what it holds, every derived number, and the model's conventions
+    (`link_notes`: what was done to the links' mass properties for MuJoCo, `deltasim.robot.links`)."""
     g = description.geometry
     name = description.name
     lines: list[str] = []
@@ -75,6 +75,7 @@ def readme_text(description: RobotDescription, identity: dict, links: dict[str, 
     add(f"| classic parameterisation: base and platform triangle sides f, e | f = 2√3 R = {_mm(2 * math.sqrt(3) * g.base_radius_m)}, e = 2√3 r = {_mm(2 * math.sqrt(3) * g.platform_radius_m)} |")
     add(f"| home (keyframe `home`) | {_pos_mm(g.home_position_m)} |")
     add(f"| base frame Σ above the floor | {_mm(g.base_height_m)} |")
+    add(f"| gravity, along Σ's z | {_g(g.gravity_m_s2, 7)} m/s² |")
     add("")
     add("## Drive")
     add("| quantity | value |")
@@ -90,8 +91,21 @@ def readme_text(description: RobotDescription, identity: dict, links: dict[str, 
     add("")
     add("## Links")
     add("Mass properties in each link's body frame (arm: x to the elbow, y along the hinge; rod: z from the elbow ball to the")
-    add("platform ball; platform: parallel to Σ at the centre of its ball plane), from the meshes' volume integrals at the")
-    add("link's mass; written as explicit `<inertial>` elements.")
+    add("platform ball; platform: parallel to Σ at the centre of its ball plane), written as explicit `<inertial>` elements:")
+    if description.link_specs:
+        stated = ", ".join(sorted(description.link_specs))
+        add(f"the description's `links` for the {stated} (its own mass, centre of mass and inertia where stated, the generated")
+        add("shape's otherwise, plus its point masses), the meshes' volume integrals at the link's mass for the others. The meshes")
+        add("are only drawn.")
+        for kind, spec in sorted(description.link_specs.items()):
+            for point in spec.point_masses:
+                where = point.at if point.at is not None else _pos_mm(point.position_m)
+                add(f"- point mass on the {kind}: {_g(point.mass_kg)} kg at {where}" + (" (each)" if point.at in ("elbow_balls", "corners") else ""))
+    else:
+        add("the meshes' volume integrals at the link's mass.")
+    for note in link_notes:
+        add("")
+        add(note)
     add("")
     add("| link | mass | centre of mass | inertia about the COM: ixx, iyy, izz, ixy, ixz, iyz |")
     add("| --- | --- | --- | --- |")
@@ -109,12 +123,14 @@ def readme_text(description: RobotDescription, identity: dict, links: dict[str, 
     add("")
     arm = links["arm"]
     rod = links["rod"]
+    bottom = rod.com_m[2] / g.forearm_length_m if rod.mass_kg > 0 else 0.5
     add("The physical model (`deltasim.dynamics.PhysicalModel`) takes the arm's centre of mass on the shoulder–elbow line and")
-    add("each rod's at its middle. Here the arm's lies "
+    add("each rod's on its axis. Here the arm's lies "
         f"{_g(abs(arm.com_m[2]) * 1e3, 3)} mm off that line (an unmodelled gravity torque of at most "
-        f"{_g(arm.mass_kg * GRAVITY_M_S2 * abs(arm.com_m[2]), 3)} N·m) and the rod's "
-        f"{_g(abs(rod.com_m[2] - g.forearm_length_m / 2) * 1e3, 3)} mm from its middle.")
-    add("It also lumps each rod as half its mass at each end, which over-counts a rod's kinetic energy by (m/12)|v₁ − v₂|²;")
+        f"{_g(arm.mass_kg * g.gravity_m_s2 * abs(arm.com_m[2]), 3)} N·m) and the rod's "
+        f"{_g(math.hypot(rod.com_m[0], rod.com_m[1]) * 1e3, 3)} mm off its axis.")
+    add(f"It lumps each rod at its two ends as its centre of mass divides it, {100 * (1 - bottom):.4g} % at the elbow and {100 * bottom:.4g} % at")
+    add("the platform (exact for its gravity and its ends' motion), which over-counts a uniform rod's kinetic energy by (m/12)|v₁ − v₂|²;")
     add(f"the rods' share of θ1, m_rod L_a² / (3 θ1), is {100 * rod.mass_kg * g.arm_length_m**2 / (3 * lumped.arm_inertia_kgm2):.2g} %, and θ1 identified from a run's")
     add("log comes out low by about 1.6–1.8 times that (measured on three robots, `tests/test_robot_dynamics.py`).")
     add("")

@@ -41,26 +41,102 @@ def axis_range_m(g: DeltaGeometry, kinematics: DeltaKinematics | None = None) ->
     return float(centre[2] - down), float(centre[2] + up)
 
 
+def can_be_home(kin: DeltaKinematics, position_m: np.ndarray) -> np.ndarray:
+    """Which poses (..., 3) pass every check a home must (`deltasim.robot.checks.validate_geometry`): reachable,
+    below the base, away from singularities, the shoulders within their stops and the rods within their cones."""
+    p = np.asarray(position_m, float)
+    flat = p.reshape(-1, 3)
+    ok = kin.regular(flat)
+    if ok.any():  # the stops only where the pose is reachable (the inverse kinematics exists)
+        ok[ok] = np.all(kin.stop_excess_deg(flat[ok]) <= 0.0, axis=-1)
+    return ok.reshape(p.shape[:-1])
+
+
 def derived_home_m(g: DeltaGeometry) -> tuple[float, float, float]:
-    """The home a description gets when it states none: the point of the axis where the Jacobian
-    is best conditioned (velocities transmitted most evenly), rounded to the millimetre. For the
-    authors' geometry that is 365 mm, their arms-horizontal pose (their planner's home: 360 mm)."""
+    """The home a description gets when it states none: of the points of the axis that can be a home
+    (`can_be_home`), the one where the Jacobian is best conditioned (velocities transmitted most
+    evenly), rounded to the millimetre. For the authors' geometry that is 365 mm, their
+    arms-horizontal pose (their planner's home: 360 mm).
+
+    Raises
+    ------
+    GeometryError
+        If no point of the axis can be a home: why, and what home (or what stop) would pass.
+    """
     kin = DeltaKinematics(g)
     z = np.linspace(0.0, g.arm_length_m + g.forearm_length_m, 4001)[1:]
     p = np.column_stack([np.zeros_like(z), np.zeros_like(z), z])
-    ok = kin.regular(p)
-    if not ok.any():
+    regular = kin.regular(p)
+    if not regular.any():
         raise GeometryError(no_workspace_message(g))
+    ok = can_be_home(kin, p)
+    if not ok.any():
+        raise GeometryError(f"no point of the axis can be the home: {axis_stop_reason(kin, p[regular])}{passing_home_hint(g, kin)}")
     cond = np.full(z.shape, np.inf)
     cond[ok] = kin.condition_number(p[ok])
     k = int(np.argmin(cond))
     lo, hi = z[max(k - 1, 0)], z[min(k + 1, len(z) - 1)]
+
+    def condition(c: float) -> float:
+        point = np.array([0.0, 0.0, c])
+        return float(kin.condition_number(point)) if can_be_home(kin, point) else math.inf
+
     for _ in range(60):  # golden-section refinement between the grid neighbours
         a, b = hi - 0.618 * (hi - lo), lo + 0.618 * (hi - lo)
-        ca, cb = (float(kin.condition_number(np.array([0.0, 0.0, c]))) if kin.regular(np.array([0.0, 0.0, c])) else math.inf for c in (a, b))
-        lo, hi = (lo, b) if ca <= cb else (a, hi)
-    best = round(float(0.5 * (lo + hi)), 3)
-    return (0.0, 0.0, best if kin.regular(np.array([0.0, 0.0, best])) else float(z[k]))
+        lo, hi = (lo, b) if condition(a) <= condition(b) else (a, hi)
+    best = 0.5 * (lo + hi)
+    # to the millimetre, on the side that passes when the best point is at the edge of what may be a home
+    rounded = [c for c in (round(best, 3), math.floor(best * 1e3) / 1e3, math.ceil(best * 1e3) / 1e3) if condition(c) < math.inf]
+    return (0.0, 0.0, min(rounded, key=condition) if rounded else float(z[k]))
+
+
+def axis_stop_reason(kin: DeltaKinematics, regular_axis_m: np.ndarray) -> str:
+    """Why no point of the axis where the robot works can be a home: the stop(s) every one of them passes."""
+    g = kin.geometry
+    excess = kin.stop_excess_deg(regular_axis_m)  # (N, 6)
+    z = regular_axis_m[:, 2]
+    span = f"where the robot works on the axis (z = {z.min() * 1e3:.1f} to {z.max() * 1e3:.1f} mm)"
+    shoulder, cone = np.max(excess[:, :3], axis=1), np.max(excess[:, 3:], axis=1)
+    if np.all(cone > 0) and not np.all(shoulder > 0):
+        k = int(np.argmin(np.where(shoulder <= 0, cone, np.inf)))
+        angle = g.ball_cone_deg + float(cone[k])
+        return (f"{span} the rods lean beyond their ball joints' {g.ball_cone_deg:g} deg cone (ball_cone_deg) wherever the shoulders are "
+                f"within their stops, {angle:.1f} deg at least (z = {z[k] * 1e3:.1f} mm); a cone of {math.ceil(angle * 10) / 10:g} deg or more would pass there")
+    if np.all(shoulder > 0) and not np.all(cone > 0):
+        k = int(np.argmin(np.where(cone <= 0, shoulder, np.inf)))
+        return (f"{span} a shoulder is beyond its stops {g.shoulder_range_deg[0]:g} to {g.shoulder_range_deg[1]:g} deg (shoulder_range_deg) wherever the "
+                f"rods are within their cone, by {float(shoulder[k]):.1f} deg at least (z = {z[k] * 1e3:.1f} mm)")
+    worst = np.maximum(shoulder, cone)
+    k = int(np.argmin(worst))
+    return (f"{span} every point is beyond a stop (the shoulders' {g.shoulder_range_deg[0]:g} to {g.shoulder_range_deg[1]:g} deg, "
+            f"the rods' {g.ball_cone_deg:g} deg cone), by {float(worst[k]):.1f} deg at least (z = {z[k] * 1e3:.1f} mm)")
+
+
+def passing_home_m(g: DeltaGeometry, kin: DeltaKinematics | None = None, grid: int = 41) -> tuple[float, float, float] | None:
+    """A pose that can be the home (`can_be_home`), to the millimetre: the best-conditioned of the axis, else of a
+    grid over the reachable box; None if none is."""
+    kin = kin or DeltaKinematics(g)
+    reach = g.arm_length_m + g.forearm_length_m
+    z = np.linspace(0.0, reach, 4001)[1:]
+    candidates = [np.column_stack([np.zeros_like(z), np.zeros_like(z), z])]
+    side = np.linspace(-reach, reach, grid)
+    x, y, h = np.meshgrid(side, side, np.linspace(0.0, reach, grid)[1:], indexing="ij")
+    candidates.append(np.column_stack([x.ravel(), y.ravel(), h.ravel()]))
+    for p in candidates:
+        p = np.round(p, 3)
+        ok = can_be_home(kin, p)
+        if ok.any():
+            best = p[ok][int(np.argmin(kin.condition_number(p[ok])))]
+            return (float(best[0]), float(best[1]), float(best[2]))
+    return None
+
+
+def passing_home_hint(g: DeltaGeometry, kin: DeltaKinematics | None = None) -> str:
+    """``; a home that passes: (x, y, z) mm (home_position_m)``, or that none does."""
+    home = passing_home_m(g, kin)
+    if home is None:
+        return "; no pose of the workspace passes every check: widen the stops (shoulder_range_deg, ball_cone_deg)"
+    return f"; a home that passes: ({home[0] * 1e3:.0f}, {home[1] * 1e3:.0f}, {home[2] * 1e3:.0f}) mm (home_position_m, in m)"
 
 
 def no_workspace_message(g: DeltaGeometry) -> str:
