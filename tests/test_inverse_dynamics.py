@@ -8,7 +8,6 @@ multipliers), independently of deltasim's dynamics.
 
 import copy
 import json
-import shutil
 
 import mujoco
 import numpy as np
@@ -19,7 +18,7 @@ from deltasim.geometry import PAPER_GEOMETRY
 from deltasim.inverse_dynamics import MotorTorques, motor_torques, physical_model_torques, shoulder_torques, velocity_map
 from deltasim.kinematics import closed_chain_qpos, closed_chain_states
 from deltasim.plant import DeltaPlant
-from deltasim.resources import model_dir
+from deltasim.robot import robot_folder
 from deltasim.trajectory import joint_reference, named_trajectory, sample, trajectory_from_dict
 
 FAST = trajectory_from_dict({"name": "fast", "waypoints_mm": [[0, 0, 360], [0, 0, 560], [250, 0, 520], [-150, 200, 450], [0, -250, 600],
@@ -138,39 +137,38 @@ def test_the_physical_model_agrees_on_the_authors_robot(plant):
 
 
 # -- a point-mass delta in closed form -----------------------------------------------------------------
-ARM_KG, ELBOW_KG, CORNER_KG, ROD_KG = 0.30, 0.15, 0.25, 1e-6
-"""Arm mass at L_a/2 (no inertia of its own), a mass at each elbow, massless forearms (MuJoCo needs a mass on a
-body with joints: 1e-6 kg, four millionths of the platform), and a mass at each of the platform's six ball joints."""
+ARM_KG, ELBOW_KG, CORNER_KG = 0.30, 0.15, 0.25
+"""Arm mass at L_a/2 (no inertia of its own), a mass at each elbow, massless forearms, a mass at each of the
+platform's six ball joints; no motor inertia; ADAMS' gravity."""
+GRAVITY_M_S2 = 9.80665
+SPRINT = {"name": "sprint", "waypoints_mm": [[0, 0, 360], [0, 0, 560], [250, 0, 520], [-150, 200, 450], [0, -250, 600], [0, 0, 360]],
+          "speed_mm_s": 1500, "blend_s": 0.08, "dwell_s": 0.0, "start_time_s": 0.0}
+"""1.5 m/s, 35 m/s² peaks, no holds at its corners."""
+
+
+def point_mass_description():
+    g = PAPER_GEOMETRY
+    return {"format": "deltasim-robot-description/1", "name": "point_mass",
+            "geometry": {"base_radius_m": g.base_radius_m, "platform_radius_m": g.platform_radius_m, "arm_length_m": g.arm_length_m,
+                         "forearm_length_m": g.forearm_length_m, "parallelogram_width_m": g.parallelogram_width_m,
+                         "motor_inertia_kgm2": 0.0, "gravity_m_s2": GRAVITY_M_S2},
+            "links": {"arm": {"mass_kg": 0.0, "point_masses": [{"mass_kg": ARM_KG, "position_m": [g.arm_length_m / 2, 0, 0]},
+                                                               {"mass_kg": ELBOW_KG, "at": "elbow"}]},
+                      "rod": {"mass_kg": 0.0},
+                      "platform": {"mass_kg": 0.0, "point_masses": [{"mass_kg": CORNER_KG, "at": "corners"}]}}}
 
 
 @pytest.fixture(scope="module")
-def point_mass_plant(tmp_path_factory):
-    """The shipped model with point-mass links and no motor inertia (MjSpec edits of its bodies)."""
+def point_mass_robot(tmp_path_factory):
+    """The point-mass delta as a robot folder, built from its description by `deltasim model`."""
     folder = tmp_path_factory.mktemp("point_mass")
-    shutil.copytree(model_dir() / "assets", folder / "assets")
-    spec = mujoco.MjSpec.from_file(str(model_dir() / "scene.xml"))
-    g = PAPER_GEOMETRY
-    la, lb = g.arm_length_m, g.forearm_length_m
-    arm_mass = ARM_KG + ELBOW_KG
-    com = (ARM_KG * la / 2 + ELBOW_KG * la) / arm_mass
-    transverse = ARM_KG * (la / 2 - com) ** 2 + ELBOW_KG * (la - com) ** 2  # two points on the arm's x axis, about their COM
-    for i in (1, 2, 3):
-        arm = spec.body(f"arm{i}")
-        arm.mass, arm.ipos, arm.fullinertia, arm.explicitinertial = arm_mass, [com, 0, 0], [1e-12, transverse, transverse, 0, 0, 0], True
-        for side in "ab":
-            rod = spec.body(f"rod{i}{side}")
-            rod.mass, rod.ipos, rod.fullinertia = ROD_KG, [0, 0, lb / 2], [ROD_KG * lb**2 / 12] * 2 + [1e-12, 0, 0, 0]
-    platform = spec.body("platform")
-    platform.mass, platform.ipos = 6 * CORNER_KG, [0, 0, 0]
-    platform.fullinertia = [3 * CORNER_KG * g.platform_radius_m**2] * 2 + [6 * CORNER_KG * g.platform_radius_m**2, 0, 0, 0]
-    for joint in spec.joints:
-        if joint.name.startswith("shoulder"):
-            joint.armature = 0.0
-    (folder / "scene.xml").write_text(spec.to_xml())
-    return DeltaPlant(g, model_dir=folder)
+    (folder / "point_mass.json").write_text(json.dumps(point_mass_description()))
+    assert main(["model", "--geometry", str(folder / "point_mass.json"), "--out", str(folder / "robot")]) == 0
+    (folder / "sprint.json").write_text(json.dumps(SPRINT))
+    return folder
 
 
-def closed_form_torques(reference, gravity_m_s2=9.81):
+def closed_form_torques(reference, gravity_m_s2=GRAVITY_M_S2):
     """Lagrange's equations of the point-mass delta with multipliers for the loops |p − C_i(α_i)|² = L_b².
 
     Arm i (mass m_a at L_a/2, m_e at the elbow): T = ½ I α̇², I = m_a (L_a/2)² + m_e L_a²; V = −g k sin α (z is along
@@ -197,18 +195,29 @@ def closed_form_torques(reference, gravity_m_s2=9.81):
     return -inertia * alpha_ddot + gravity_m_s2 * moment * np.cos(alpha) - 2 * lam * np.sum(rod * centre_dalpha, axis=-1)
 
 
-def test_point_mass_delta_against_its_closed_form(point_mass_plant):
-    """`deltasim torques`' computation on the point-mass delta, a 1.5 m/s motion (35 m/s² peaks): within 0.5 % RMS."""
-    motion = trajectory_from_dict({"name": "sprint", "waypoints_mm": [[0, 0, 360], [0, 0, 560], [250, 0, 520], [-150, 200, 450],
-                                                                      [0, -250, 600], [0, 0, 360]],
-                                   "speed_mm_s": 1500, "blend_s": 0.08, "dwell_s": 0.0, "start_time_s": 0.0})
-    reference = joint_reference(motion, point_mass_plant.kinematics)
-    assert np.max(np.abs(reference.acceleration_m_s2)) > 30
-    ours = shoulder_torques(point_mass_plant, reference)
+def test_point_mass_delta_against_its_closed_form(point_mass_robot, capsys):
+    """`deltasim torques` on the point-mass delta built from its description, a 1.5 m/s motion (35 m/s² peaks):
+    within 0.5 % RMS of the closed form, peaks too."""
+    folder = point_mass_robot
+    argv = ["torques", "--robot", str(folder / "robot"), "--traj", str(folder / "sprint.json"), "--out", str(folder), "--no-figure"]
+    assert main(argv) == 0
+    table = np.genfromtxt(folder / "sprint_torques_robot-point_mass.csv", delimiter=",", names=True)
+    ours = np.column_stack([table[f"tau{i}_nm"] for i in (1, 2, 3)])
+    plant = DeltaPlant(robot_folder(folder / "robot").geometry, model_dir=folder / "robot")
+    reference = joint_reference(trajectory_from_dict(SPRINT), plant.kinematics)
+    assert np.max(np.abs(reference.acceleration_m_s2)) > 30 and np.allclose(table["t_s"], reference.t_s)
     truth = closed_form_torques(reference)
     rms = np.sqrt(np.mean(truth**2, axis=0))
-    assert np.all(np.sqrt(np.mean((ours - truth) ** 2, axis=0)) / rms < 0.005)  # measured 1.4-1.7e-4
+    assert np.all(np.sqrt(np.mean((ours - truth) ** 2, axis=0)) / rms < 0.005)  # measured 6.9-7.6e-4: the rods' 1.5 g (`robot.links`)
     assert np.all(np.abs(np.max(np.abs(ours), axis=0) / np.max(np.abs(truth), axis=0) - 1) < 0.005)  # peaks too
+    # at rest (t = 0) only gravity acts: the description's 9.80665, exactly, and not 9.81
+    assert np.allclose(ours[0], truth[0], rtol=1e-7) and not np.allclose(ours[0], closed_form_torques(reference, 9.81)[0], rtol=1e-4)
+    # and the lumped θ of its README are the closed form's
+    lumped = json.loads((folder / "robot" / "robot.json").read_text())["lumped_parameters"]
+    la = PAPER_GEOMETRY.arm_length_m
+    assert lumped["arm_inertia_kgm2"] == pytest.approx(ARM_KG * (la / 2) ** 2 + ELBOW_KG * la**2, rel=1e-6)
+    assert lumped["arm_gravity_moment_nm"] == pytest.approx((ARM_KG * la / 2 + ELBOW_KG * la) * GRAVITY_M_S2, rel=1e-6)
+    assert lumped["platform_effective_mass_kg"] == pytest.approx(6 * CORNER_KG, rel=1e-6)
 
 
 # -- the summary and the command ------------------------------------------------------------------

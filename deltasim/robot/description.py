@@ -219,7 +219,7 @@ def description_from_document(document: Any, folder: str | os.PathLike, default_
                 raise GeometryError(f"geometry.{key} and links.{kind}.mass_kg both state the {kind}'s own mass: give it once")
             own = spec.mass_kg if spec.mass_kg is not None else float(fields.get(key, 0.0))
             link_specs[kind] = dataclasses.replace(spec, mass_kg=own)
-            fields[key] = link_specs[kind].total_mass_kg  # what the geometry records: the link's whole mass
+            fields[key] = float(f"{link_specs[kind].total_mass_kg:.12g}")  # what the geometry records: the link's whole mass
         missing = [f for f in REQUIRED_FIELDS if f not in fields]
         if missing:
             raise GeometryError(f"geometry: missing {missing} (a description states every dimension, each link's mass (here or in "

@@ -16,9 +16,9 @@ positive mass and a positive-definite inertia on every body that moves; two case
 
 - **A massless rod** (own mass and point masses together below `MASSLESS_ROD_FRACTION` of the
   platform's mass) becomes a uniform rod of that mass, and the same mass is taken from where its
-  ends are (half at its elbow ball off the arm, half at its platform ball off the platform), so the
-  masses at the elbows and the platform, what a lumped model sees, are the description's; what is
-  left is the small rod's own rotational inertia. A lighter rod lets MuJoCo's soft loops open: on
+  ends are (a forearm's two tops off the arm at the elbow, each bottom off the platform at its
+  ball), so the masses at the elbows and the platform, what a lumped model sees, are the
+  description's; what is left is the small rod's own rotational inertia. A lighter rod lets MuJoCo's soft loops open: on
   the point-mass delta of ``tests/test_inverse_dynamics.py`` (1.5 kg platform, 1.5 m/s) the loops
   opened 0.6 µm with 1.5 g rods, 1.9 µm with 0.5 g, 9 µm with 0.1 g and 7 mm with 1 mg, while the
   inverse-dynamics torques moved 0.08 % of their RMS from the massless closed form with 1.5 g.
@@ -206,20 +206,25 @@ def resolve_links(g: DeltaGeometry, specs: dict[str, LinkSpec], shapes: dict[str
         extra = floor - rod_kg
         lb, radius = g.forearm_length_m, g.rod_radius_m
         parts["rod"].append((extra, np.array([0.0, 0.0, lb / 2]), np.diag([extra * lb**2 / 12] * 2 + [extra * radius**2 / 2])))
-        half = g.parallelogram_width_m / 2
-        taken_arm = [(-extra / 2, np.array([g.arm_length_m, s * half, 0.0]), np.zeros((3, 3))) for s in (1, -1)]
-        taken_platform = [(-extra / 2, p, np.zeros((3, 3))) for p in platform_balls(g)]
+        # the same mass off where the rods' ends are: a forearm's two tops at the elbow, each bottom at its platform ball
+        taken = {"arm": [(-extra, np.array([g.arm_length_m, 0.0, 0.0]), np.zeros((3, 3)))],
+                 "platform": [(-extra / 2, p, np.zeros((3, 3))) for p in platform_balls(g)]}
         changed.add("rod")
-        if _valid(parts["arm"] + taken_arm) and _valid(parts["platform"] + taken_platform):
-            parts["arm"] += taken_arm
-            parts["platform"] += taken_platform
-            changed.update(("arm", "platform"))
-            notes.append(f"The rods are lighter than {MASSLESS_ROD_FRACTION:g} of the platform's mass ({rod_kg:.3g} kg): MuJoCo gets uniform "
-                         f"rods of {floor:.4g} kg, the same mass taken from the arms at the elbow balls and from the platform at its balls, "
-                         "so the masses at the elbows and at the platform stay the description's (`deltasim.robot.links`).")
+        given = [kind for kind, away in taken.items() if _valid(parts[kind] + away)]
+        for kind in given:
+            parts[kind] += taken[kind]
+            changed.add(kind)
+        kept = {"arm": "the elbows", "platform": "the platform"}
+        text = (f"The rods are lighter than {MASSLESS_ROD_FRACTION:g} of the platform's mass ({rod_kg:.3g} kg each): MuJoCo gets uniform "
+                f"rods of {floor:.4g} kg (a lighter rod lets its soft loops open), ")
+        if len(given) == 2:
+            text += "the same mass taken off the elbows and the platform, so the masses a lumped model sees there stay the description's."
+        elif given:
+            text += (f"the same mass taken off {kept[given[0]]}; added at {kept[({'arm', 'platform'} - set(given)).pop()]} "
+                     "(too light there to give it up).")
         else:
-            notes.append(f"The rods are lighter than {MASSLESS_ROD_FRACTION:g} of the platform's mass ({rod_kg:.3g} kg): MuJoCo gets uniform "
-                         f"rods of {floor:.4g} kg, added (the arms or the platform are too light to give it up).")
+            text += "added (the arms and the platform are too light there to give it up)."
+        notes.append(text + " (`deltasim.robot.links`)")
     inertials = {}
     for kind in LINKS:
         if kind not in changed and shapes[kind].mass_kg > 0:

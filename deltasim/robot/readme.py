@@ -93,10 +93,11 @@ def readme_text(description: RobotDescription, identity: dict, links: dict[str, 
     add("Mass properties in each link's body frame (arm: x to the elbow, y along the hinge; rod: z from the elbow ball to the")
     add("platform ball; platform: parallel to Σ at the centre of its ball plane), written as explicit `<inertial>` elements:")
     if description.link_specs:
-        stated = ", ".join(sorted(description.link_specs))
-        add(f"the description's `links` for the {stated} (its own mass, centre of mass and inertia where stated, the generated")
-        add("shape's otherwise, plus its point masses), the meshes' volume integrals at the link's mass for the others. The meshes")
-        add("are only drawn.")
+        stated = [kind for kind in ("arm", "rod", "platform") if kind in description.link_specs]
+        others = [kind for kind in ("arm", "rod", "platform") if kind not in description.link_specs]
+        add(f"the description's `links` for the {', '.join(stated)} (its own mass, centre of mass and inertia where stated, the")
+        add("generated shape's otherwise, plus its point masses)" + (f"; the meshes' volume integrals at the link's mass for the {', '.join(others)}" if others else "")
+            + ". The meshes are only drawn.")
         for kind, spec in sorted(description.link_specs.items()):
             for point in spec.point_masses:
                 where = point.at if point.at is not None else _pos_mm(point.position_m)
