@@ -209,12 +209,17 @@ class Comparison:
 
 
 def acceleration_jumps(t_s: np.ndarray, acceleration: np.ndarray, fraction: float = JUMP_FRACTION) -> np.ndarray:
-    """Times (s) where a joint's acceleration jumps (`JUMP_FRACTION`): midpoints of the samples between which it does."""
+    """Times (s) where the motion's acceleration jumps (`JUMP_FRACTION` from one sample to the next, any joint):
+    the middle of each run of consecutive such steps (a jump smoothed over a few samples is one jump)."""
     peak = np.max(np.abs(acceleration), axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
         change = np.abs(np.diff(acceleration, axis=0)) / peak
     jumped = np.any(np.nan_to_num(change) > fraction, axis=1)
-    return 0.5 * (t_s[1:][jumped] + t_s[:-1][jumped])
+    steps = np.flatnonzero(jumped)
+    if steps.size == 0:
+        return np.empty(0)
+    runs = np.split(steps, np.flatnonzero(np.diff(steps) > 1) + 1)
+    return np.array([0.5 * (t_s[run[0]] + t_s[run[-1] + 1]) for run in runs])
 
 
 def compare(a: Series, b: Series, dt_s: float | None = None, exclude_jumps_s: float = 0.0,
