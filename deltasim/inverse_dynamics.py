@@ -47,11 +47,12 @@ from deltasim.kinematics import closed_chain_states
 from deltasim.plant import DeltaPlant
 from deltasim.trajectory import JointReference
 
-KNOT_SPACING_M = 0.010
+KNOT_SPACING_M = 0.020
 """Platform travel between two knots of the coefficient splines. The coefficients vary over the
-robot's lengths (L_a, L_b: 0.27 and 0.56 m for the authors' delta); with 10 mm the torques are
-within 2·10⁻⁶ (T1) and 8·10⁻⁶ (a 0.6 m/s motion) of their RMS of MuJoCo at every sample
-(``tests/test_inverse_dynamics.py``; 5 mm: 1.3·10⁻⁷ and 6·10⁻⁷)."""
+robot's lengths (L_a, L_b: 0.27 and 0.56 m for the authors' delta); with 20 mm the torques are
+within 1.3·10⁻⁵ (T1) and 7.5·10⁻⁵ (a 0.6 m/s motion) of their RMS of MuJoCo at every sample
+(``tests/test_inverse_dynamics.py``; 10 mm: 1.5·10⁻⁶ and 8·10⁻⁶; 5 mm: 1.3·10⁻⁷ and 6·10⁻⁷), and
+T1 takes 105 knots (16 ms, against 21 ms with 10 mm: the rest is the samples' own arithmetic)."""
 _PAIRS = ((0, 1), (0, 2), (1, 2))
 
 
@@ -161,30 +162,29 @@ def shoulder_torques(plant: DeltaPlant, reference: JointReference, knot_spacing_
     knots = _knots(stretches, travel, knot_spacing_m)
     table = _coefficients(plant, p[knots]).reshape(len(knots), 39)  # 13 coefficients x 3 joints per knot
     # Every sample's coefficients are a cubic in its local coordinate x on one piece: the pieces of each
-    # stretch's spline along the path, one constant piece per hold and per knot of a short stretch.
-    pieces, piece, x = [], np.empty(len(p), dtype=np.intp), np.zeros(len(p))
-    count = 0
+    # stretch's spline along the path, one constant piece per hold and per knot of a short stretch. The
+    # samples of a piece are contiguous, so τ = [x^m · feature_f] · C_piece is one small product per piece.
+    features = np.concatenate([np.ones((len(p), 1)), a, v * v, v, np.stack([v[:, i] * v[:, j] for i, j in _PAIRS], axis=1)], axis=1)
+    tau = np.empty((len(p), 3))
     for first, last, moving in stretches:  # samples first..last, both included
         rows = np.arange(np.searchsorted(knots, first), np.searchsorted(knots, last) + 1)
+        samples = slice(first, last + 1)
         if moving and len(rows) >= 4:
             spline = _spline(travel[knots[rows]], table[rows])  # PPoly: c (4, pieces, 39), breakpoints x
-            found = np.clip(np.searchsorted(spline.x, travel[first:last + 1], side="right") - 1, 0, len(spline.x) - 2)
-            piece[first:last + 1] = count + found
-            x[first:last + 1] = travel[first:last + 1] - spline.x[found]
-            pieces.append(np.moveaxis(spline.c, 0, 1)[:, ::-1])  # (pieces, 4, 39), ascending powers
-            count += spline.c.shape[1]
-            continue
-        if not moving:
-            rows = rows[:1]  # a hold's one pose: its first sample is its knot
-        constant = np.zeros((len(rows), 4, 39))
-        constant[:, 0] = table[rows]
-        pieces.append(constant)
-        piece[first:last + 1] = count if not moving else count + np.searchsorted(knots[rows], np.arange(first, last + 1))
-        count += len(rows)
-    powers = np.stack([np.ones_like(x), x, x * x, x * x * x], axis=1)[:, None, :]
-    coefficients = np.matmul(powers, np.concatenate(pieces)[piece])[:, 0].reshape(len(p), 13, 3)
-    features = np.concatenate([np.ones((len(p), 1)), a, v * v, v, np.stack([v[:, i] * v[:, j] for i, j in _PAIRS], axis=1)], axis=1)
-    return np.matmul(features[:, None, :], coefficients)[:, 0]
+            s_here = travel[samples]
+            found = np.clip(np.searchsorted(spline.x, s_here, side="right") - 1, 0, len(spline.x) - 2)
+            x = s_here - spline.x[found]
+            basis = (np.stack([x * x * x, x * x, x, np.ones_like(x)], axis=1)[:, :, None] * features[samples, None, :]).reshape(-1, 4 * 13)
+            pieces = np.moveaxis(spline.c, 0, 1).reshape(spline.c.shape[1], 4 * 13, 3)  # (pieces, powers x features, joints)
+            starts = np.flatnonzero(np.diff(found, prepend=-1))
+            out = tau[samples]
+            for begin, end in zip(starts, [*starts[1:], len(found)]):
+                out[begin:end] = basis[begin:end] @ pieces[found[begin]]
+        elif not moving:
+            tau[samples] = features[samples] @ table[rows[0]].reshape(13, 3)  # a hold's one pose: its first sample is its knot
+        else:  # a stretch of a few samples: every one is a knot
+            tau[samples] = np.einsum("nf,nfk->nk", features[samples], table[np.searchsorted(knots, np.arange(first, last + 1))].reshape(-1, 13, 3))
+    return tau
 
 
 def _spline(x: np.ndarray, y: np.ndarray):
@@ -248,16 +248,15 @@ def _coefficients(plant: DeltaPlant, position_m: np.ndarray) -> np.ndarray:
     g, kin = plant.geometry, plant.kinematics
     k, nv = len(position_m), plant.model.nv
     directions = np.concatenate([np.eye(3), [np.eye(3)[i] + np.eye(3)[j] for i, j in _PAIRS]])  # (6, 3)
-    repeated = np.repeat(position_m, len(directions), axis=0)
-    qpos, vel, acc = closed_chain_states(g, repeated, np.tile(directions, (k, 1)), np.zeros_like(repeated), kin)
+    velocities = np.broadcast_to(directions, (k, *directions.shape))
+    qpos, vel, acc = closed_chain_states(g, position_m, velocities, np.zeros_like(velocities), kin)  # (K, 6, nv)
     assert vel is not None and acc is not None
-    vel, acc = vel.reshape(k, len(directions), nv), acc.reshape(k, len(directions), nv)
     g_map = np.swapaxes(vel[:, :3], 1, 2)  # G e_j = the velocity of ṗ = e_j, (K, nv, 3)
     qvel = np.zeros((k, 10, nv))
     qacc = np.zeros((k, 10, nv))
     qacc[:, 1:4] = vel[:, :3]
     qvel[:, 4:], qacc[:, 4:] = vel, acc
-    tau = _motor_share(plant, position_m, plant.tree_forces(qpos[::len(directions)], qvel, qacc), g_map)  # (K, 10, 3)
+    tau = _motor_share(plant, position_m, plant.tree_forces(qpos, qvel, qacc), g_map)  # (K, 10, 3)
     damping = _motor_share(plant, position_m, plant.model.dof_damping * vel[:, :3], g_map)  # D e_j
     gravity = tau[:, 0]
     once = tau[:, 4:7] - gravity[:, None]  # Q[e_j, e_j] + D e_j

@@ -353,11 +353,19 @@ def closed_chain_qpos(g: DeltaGeometry, position_m: np.ndarray, kinematics: Delt
     return closed_chain_states(g, p.reshape(1, 3), kinematics=kinematics)[0][0]
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a × b over the last axis (numpy's `cross` costs more in its axis handling than in the products here)."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
 def closed_chain_states(g: DeltaGeometry, position_m: np.ndarray, velocity_m_s: np.ndarray | None = None,
                         acceleration_m_s2: np.ndarray | None = None, kinematics: DeltaKinematics | None = None
                         ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """MuJoCo's qpos (N, nq), qvel (N, nv) and qacc (N, nv) of the whole mechanism moving with the
     platform's p, ṗ, p̈ (Σ, (N, 3) each), every loop closed exactly; qvel (qacc) None without ṗ (p̈).
+    ṗ and p̈ may also be (N, V, 3), V motions through each configuration: then qvel and qacc are (N, V, nv)
+    (the configuration's part is computed once).
 
     Chain i: the shoulder α_i, α̇_i = J ṗ, α̈_i = J p̈ + J̇ ṗ. Its rods are parallel to
     w = p − C_i(α_i) (eq. 10), of length L_b, with ẇ = ṗ − C_i' α̇_i and ẅ = p̈ − C_i'' α̇_i² − C_i' α̈_i;
@@ -374,12 +382,14 @@ def closed_chain_states(g: DeltaGeometry, position_m: np.ndarray, velocity_m_s: 
     alpha = kin.inverse(p, check=False)
     moving = velocity_m_s is not None
     accelerating = moving and acceleration_m_s2 is not None
+    several = velocity_m_s is not None and np.ndim(velocity_m_s) == 3
     if moving:
-        v = np.asarray(velocity_m_s, float).reshape(-1, 3)
-        alpha_dot = kin.joint_velocity(p, alpha, v)
+        v = np.asarray(velocity_m_s, float).reshape(n, -1, 3)  # (N, V, 3)
+        p1, alpha1 = p[:, None, :], alpha[:, None, :]
+        alpha_dot = kin.joint_velocity(p1, alpha1, v)
     if accelerating:
-        a = np.asarray(acceleration_m_s2, float).reshape(-1, 3)
-        alpha_ddot = kin.joint_acceleration(p, alpha, v, alpha_dot, a)
+        a = np.broadcast_to(np.asarray(acceleration_m_s2, float).reshape(n, -1, 3), v.shape)
+        alpha_ddot = kin.joint_acceleration(p1, alpha1, v, alpha_dot, a)
     centres = kin.sphere_centres(alpha)
     qpos, qvel, qacc = [], [], []
     la = g.arm_length_m
@@ -395,26 +405,31 @@ def closed_chain_states(g: DeltaGeometry, position_m: np.ndarray, velocity_m_s: 
         if not moving:
             continue
         rod = arm @ _quat_matrices(q_rod)  # Σ ← rod
-        length = np.linalg.norm(w, axis=-1, keepdims=True)
-        d = w / length
-        ad = alpha_dot[:, i:i + 1]
-        w_dot = v - la * z_arm * ad
-        omega_rod = np.cross(d, w_dot / length)
+        length = np.linalg.norm(w, axis=-1, keepdims=True)[:, None, :]
+        d = (w[:, None, :] / length)  # (N, 1, 3)
+        ad = alpha_dot[..., i:i + 1]  # (N, V, 1)
+        w_dot = v - la * z_arm[:, None, :] * ad
+        omega_rod = _cross(d, w_dot / length)
         omega_arm = -ad * t
-        ball_vel = np.einsum("nji,nj->ni", rod, omega_rod - omega_arm)
+        ball_vel = np.einsum("nji,nvj->nvi", rod, omega_rod - omega_arm)
         qvel += [ad, ball_vel, ball_vel]
         if not accelerating:
             continue
-        add = alpha_ddot[:, i:i + 1]
-        w_ddot = a + la * x_arm * ad**2 - la * z_arm * add
-        omega_rod_dot = np.cross(d, w_ddot / length)
-        ball_acc = np.einsum("nji,nj->ni", rod, omega_rod_dot + add * t + np.cross(omega_rod, omega_arm))
+        add = alpha_ddot[..., i:i + 1]
+        w_ddot = a + la * x_arm[:, None, :] * ad**2 - la * z_arm[:, None, :] * add
+        omega_rod_dot = _cross(d, w_ddot / length)
+        ball_acc = np.einsum("nji,nvj->nvi", rod, omega_rod_dot + add * t + _cross(omega_rod, omega_arm))
         qacc += [add, ball_acc, ball_acc]
     qpos += [base_to_world(g, p), np.broadcast_to(np.array(BASE_QUAT_WORLD), (n, 4))]
     to_world = np.array([1.0, -1.0, -1.0])  # Σ is π about world x: velocities map as (x, −y, −z)
     if moving:
-        qvel += [v * to_world, np.zeros((n, 3))]
+        zeros = np.zeros(v.shape)
+        qvel += [v * to_world, zeros]
     if accelerating:
-        qacc += [a * to_world, np.zeros((n, 3))]
-    return (np.concatenate(qpos, axis=1), np.concatenate(qvel, axis=1) if moving else None,
-            np.concatenate(qacc, axis=1) if accelerating else None)
+        qacc += [a * to_world, zeros]
+    out_vel = np.concatenate(qvel, axis=-1) if moving else None
+    out_acc = np.concatenate(qacc, axis=-1) if accelerating else None
+    if moving and not several:  # (N, 1, nv) -> (N, nv)
+        out_vel = out_vel[:, 0]  # type: ignore[index]
+        out_acc = out_acc[:, 0] if out_acc is not None else None
+    return np.concatenate(qpos, axis=1), out_vel, out_acc

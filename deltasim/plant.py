@@ -417,6 +417,22 @@ class DeltaPlant:
             raise ValueError(f"expected qpos (N, {m.nq}), qvel and qacc (N, V, {m.nv}), got {qpos.shape}, {qvel.shape}, {qacc.shape}")
         data = mujoco.MjData(m)  # the plant's own state stays as it is
         out = np.empty(qvel.shape)
+        if not (m.jnt_stiffness.any() or m.body_gravcomp.any() or m.ntendon or m.opt.density or m.opt.viscosity):
+            # the passive forces are the joints' damping alone (deltasim's models): −damping ∘ q̇, without a call per state
+            kinematics, com_position, com_velocity, rne = mujoco.mj_kinematics, mujoco.mj_comPos, mujoco.mj_comVel, mujoco.mj_rne
+            qpos_v, qvel_v, qacc_v = data.qpos, data.qvel, data.qacc
+            same = np.concatenate([np.zeros((len(qpos), 1), dtype=bool), np.all(qvel[:, 1:] == qvel[:, :-1], axis=2)], axis=1).tolist()
+            for k in range(len(qpos)):
+                qpos_v[:] = qpos[k]
+                kinematics(m, data)
+                com_position(m, data)
+                for vel, acc, force, repeated in zip(qvel[k], qacc[k], out[k], same[k]):
+                    if not repeated:
+                        qvel_v[:] = vel
+                        com_velocity(m, data)
+                    qacc_v[:] = acc
+                    rne(m, data, 1, force)
+            return out + qacc * m.dof_armature + qvel * m.dof_damping
         passive = np.empty(qvel.shape)
         qpos_v, qvel_v, qacc_v, passive_v = data.qpos, data.qvel, data.qacc, data.qfrc_passive
         kinematics, com_position, com_velocity, rne, passive_forces = (mujoco.mj_kinematics, mujoco.mj_comPos, mujoco.mj_comVel,

@@ -63,7 +63,13 @@ def test_closed_chain_states_are_mujocos_kinematics(plant):
         assert np.max(np.abs((after - before) / h - qacc[1])[kept]) < 1e-3  # central second difference, h = 1e-5 s
 
 
-def test_tree_forces_are_mj_inverse_without_constraints(plant):
+@pytest.mark.parametrize("springs", [False, True])
+def test_tree_forces_are_mj_inverse_without_constraints(plant, springs):
+    """Both ways of getting the passive forces: the joints' damping alone (deltasim's models), and MuJoCo's
+    `mj_passive` (here because the shoulders are given springs)."""
+    if springs:
+        plant = DeltaPlant()
+        plant.model.jnt_stiffness[:] = 0.3
     reference = joint_reference(FAST, plant.kinematics)
     k = np.arange(0, len(reference), 311)
     qpos, qvel, qacc = closed_chain_states(plant.geometry, reference.position_m[k], reference.velocity_m_s[k], reference.acceleration_m_s2[k])
@@ -98,12 +104,12 @@ def test_mj_inverse_with_the_loops_is_not_the_balance(plant):
 
 @pytest.mark.parametrize("name", ["T1", "fast"])
 def test_knots_agree_with_mujoco_at_every_sample(plant, name):
-    """The default (coefficients splined between knots every 10 mm of travel) against MuJoCo at every sample."""
+    """The default (coefficients splined between knots every 20 mm of travel) against MuJoCo at every sample."""
     reference = joint_reference(named_trajectory("T1") if name == "T1" else FAST, plant.kinematics)
     exact = shoulder_torques(plant, reference, knot_spacing_m=0.0)
     fast = shoulder_torques(plant, reference)
     rms = np.sqrt(np.mean(exact**2, axis=0))
-    assert np.max(np.abs(fast - exact) / rms) < 2e-5  # measured 1.5e-6 (T1), 8e-6 (fast)
+    assert np.max(np.abs(fast - exact) / rms) < 2e-4  # measured 1.3e-5 (T1), 7.5e-5 (fast)
     assert np.max(np.abs(shoulder_torques(plant, reference, 0.005) - exact) / rms) < 2e-6  # measured 1.3e-7, 6e-7
 
 

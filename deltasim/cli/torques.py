@@ -26,7 +26,7 @@ def add_parser(sub) -> None:
     p.add_argument("--payload-kg", type=float, default=0.0, metavar="KG", help="payload fixed under the platform, kg (default 0 kg)")
     p.add_argument("--dt-ms", type=float, default=1.0, metavar="MS", help="sample period of the results (default %(default)s ms, the loop's)")
     p.add_argument("--exact", action="store_true",
-                   help="MuJoCo at every sample (default: at knots every 10 mm of travel, splined; within 1e-5 of it)")
+                   help="MuJoCo at every sample (default: at knots every 20 mm of travel, splined: within 1e-4 of it)")
     p.add_argument("--allow-stops", action="store_true", help="accept a motion whose path reaches a mechanical stop (refused otherwise)")
     p.add_argument("--no-figure", action="store_true", help="write the CSV and the JSON summary only")
     p.add_argument("--out", type=path_type, default=Path("runs"), help="output folder (default %(default)s)")
