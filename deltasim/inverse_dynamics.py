@@ -157,8 +157,10 @@ def shoulder_torques(plant: DeltaPlant, reference: JointReference, knot_spacing_
         assert qvel is not None and qacc is not None
         force = plant.tree_forces(qpos, qvel[:, None, :], qacc[:, None, :])[:, 0]
         return _motor_share(plant, p, force, velocity_map(plant, p))
-    travel = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
-    stretches = _stretches(p, v, a)
+    step = np.diff(p, axis=0)
+    step_length = np.sqrt(np.einsum("ni,ni->n", step, step))
+    travel = np.concatenate([[0.0], np.cumsum(step_length)])
+    stretches = _stretches(step, step_length, v, a)
     knots = _knots(stretches, travel, knot_spacing_m)
     table = _coefficients(plant, p[knots]).reshape(len(knots), 39)  # 13 coefficients x 3 joints per knot
     # Every sample's coefficients are a cubic in its local coordinate x on one piece: the pieces of each
@@ -173,8 +175,13 @@ def shoulder_torques(plant: DeltaPlant, reference: JointReference, knot_spacing_
             spline = _spline(travel[knots[rows]], table[rows])  # PPoly: c (4, pieces, 39), breakpoints x
             s_here = travel[samples]
             found = np.clip(np.searchsorted(spline.x, s_here, side="right") - 1, 0, len(spline.x) - 2)
-            x = s_here - spline.x[found]
-            basis = (np.stack([x * x * x, x * x, x, np.ones_like(x)], axis=1)[:, :, None] * features[samples, None, :]).reshape(-1, 4 * 13)
+            x = (s_here - spline.x[found])[:, None]
+            powers = np.empty((len(x), 4, 13))  # [x³ F, x² F, x F, F]: the powers of x times the features
+            powers[:, 3] = features[samples]
+            np.multiply(powers[:, 3], x, out=powers[:, 2])
+            np.multiply(powers[:, 2], x, out=powers[:, 1])
+            np.multiply(powers[:, 1], x, out=powers[:, 0])
+            basis = powers.reshape(-1, 4 * 13)
             pieces = np.moveaxis(spline.c, 0, 1).reshape(spline.c.shape[1], 4 * 13, 3)  # (pieces, powers x features, joints)
             starts = np.flatnonzero(np.diff(found, prepend=-1))
             out = tau[samples]
@@ -199,15 +206,14 @@ CORNER_DEG = 10.0
 within stretches, where they are smooth."""
 
 
-def _stretches(p: np.ndarray, v: np.ndarray, a: np.ndarray) -> list[tuple[int, int, bool]]:
-    """(first, last, moving) sample ranges: holds (the platform exactly at rest: ṗ = p̈ = 0) and stretches
-    of motion between holds and corners (`CORNER_DEG`); a corner sample ends one stretch and starts the next."""
-    n = len(p)
-    resting = ~np.any(v != 0.0, axis=1) & ~np.any(a != 0.0, axis=1)
-    step = np.diff(p, axis=0)
-    length = np.linalg.norm(step, axis=1)
+def _stretches(step: np.ndarray, length: np.ndarray, v: np.ndarray, a: np.ndarray) -> list[tuple[int, int, bool]]:
+    """(first, last, moving) sample ranges from the platform's steps between samples (N − 1, 3) and their
+    lengths: holds (the platform exactly at rest: ṗ = p̈ = 0) and stretches of motion between holds and
+    corners (`CORNER_DEG`); a corner sample ends one stretch and starts the next."""
+    n = len(v)
+    resting = ~(v != 0.0).any(axis=1) & ~(a != 0.0).any(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        cosine = np.sum(step[1:] * step[:-1], axis=1) / (length[1:] * length[:-1])
+        cosine = np.einsum("ni,ni->n", step[1:], step[:-1]) / (length[1:] * length[:-1])
     corner = np.zeros(n, dtype=bool)
     corner[1:-1] = ~(cosine >= math.cos(math.radians(CORNER_DEG)))  # a zero step counts as a corner too
     changes = np.flatnonzero(resting[1:] != resting[:-1]) + 1
