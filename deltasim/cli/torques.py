@@ -67,8 +67,8 @@ def handle(args: argparse.Namespace) -> ExitCode:
                 "method": "MuJoCo at every sample" if args.exact else f"MuJoCo at knots every {KNOT_SPACING_M * 1e3:g} mm of travel, splined"}
     paths = write_torques(result, folder, stem, identity, figure=not args.no_figure)
     summary = result.summary()
-    print(f"{stem}: {result.t_s[-1]:.3f} s of motion, {len(result.t_s)} samples, inverse dynamics in {elapsed:.3f} s "
-          f"({result.t_s[-1] / elapsed:.0f}x real time); gear ratio N = {result.gear_ratio:g}")
+    print(f"{stem}: {result.t_s[-1]:.3f} s of motion, {len(result.t_s)} samples, computed in {elapsed:.2f} s (the motion sampled, "
+          f"MuJoCo's inverse dynamics and the analytic model's); gear ratio N = {result.gear_ratio:g}")
     print(f"{'joint':<7}{'peak τ':>10}{'RMS τ':>10}{'at t':>9}{'peak speed':>12}{'peak power':>12}{'motor peak τ':>14}{'motor RMS τ':>13}"
           f"{'motor speed':>13}{'model RMS Δ':>13}")
     print(f"{'':<7}{'N·m':>10}{'N·m':>10}{'s':>9}{'rad/s':>12}{'W':>12}{'N·m':>14}{'N·m':>13}{'rpm':>13}{'%':>13}")

@@ -20,8 +20,9 @@ positive mass and a positive-definite inertia on every body that moves; two case
   ball), so the masses at the elbows and the platform, what a lumped model sees, are the
   description's; what is left is the small rod's own rotational inertia. A lighter rod lets MuJoCo's soft loops open: on
   the point-mass delta of ``tests/test_inverse_dynamics.py`` (1.5 kg platform, 1.5 m/s) the loops
-  opened 0.6 µm with 1.5 g rods, 1.9 µm with 0.5 g, 9 µm with 0.1 g and 7 mm with 1 mg, while the
-  inverse-dynamics torques moved 0.08 % of their RMS from the massless closed form with 1.5 g.
+  opened 0.6 µm with 1.5 g rods, 1.9 µm with 0.5 g, 9 µm with 0.1 g, 80 µm with 10 mg and 7 mm with
+  1 mg, while the inverse-dynamics torques moved 0.08 % of their RMS from the massless closed form
+  with 1.5 g (0.22 % with 1 g added rather than taken from the ends).
 - **A line or a point of masses** (an arm of point masses on its x axis has no inertia about it):
   principal moments below `INERTIA_FLOOR_FRACTION` of the largest are raised to it (about an axis
   the link cannot turn about, or by a negligible amount).
