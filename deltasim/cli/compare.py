@@ -90,7 +90,7 @@ def handle(args: argparse.Namespace) -> ExitCode:
     result = compare(sides[0], sides[1], None if args.dt_ms is None else args.dt_ms * 1e-3, args.exclude_jumps * 1e-3, args.jump_times)
     print(format_comparison(result))
     folder = output_folder(args.out)
-    stem = f"compare_{safe_label(Path(args.a).stem, 28)}_vs_{safe_label(Path(args.b).stem, 28)}"
+    stem = f"compare_{safe_label(Path(args.a).stem, 48)}_vs_{safe_label(Path(args.b).stem, 48)}"
     print(f"json:    {write_json(inside(folder, f'{stem}.json'), result.to_dict())}")
     if not args.no_figure:
         print(f"figure:  {plot_comparison(result, inside(folder, f'{stem}.png'))}")
