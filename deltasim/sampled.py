@@ -265,8 +265,9 @@ def _forward(where: str, kinematics: DeltaKinematics, t: np.ndarray, alpha: np.n
             for k in range(start, min(start + _CHUNK, len(alpha))):
                 try:
                     kinematics.forward(alpha[k])
-                except WorkspaceError as exc:
-                    raise TrajectoryError(f"{where}: at t = {t[k]:.4f} s the joint angles {_deg(alpha[k])} {str(exc).split(' have ')[-1]}") from None
+                except WorkspaceError:
+                    raise TrajectoryError(f"{where}: at t = {t[k]:.4f} s the joint angles {_deg(alpha[k])} have no assembly: "
+                                          "the forearms' spheres do not meet (no platform position has these angles)") from None
     raise AssertionError("the batch failed, so some sample must")  # pragma: no cover
 
 
