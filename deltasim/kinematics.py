@@ -342,15 +342,37 @@ def _quat_matrices(q: np.ndarray) -> np.ndarray:
     ], axis=-2)
 
 
+def _quat_from_z(direction: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) of the smallest rotation taking +z onto `direction`."""
+    d = direction / np.linalg.norm(direction)
+    w = 1.0 + d[2]
+    if w < 1e-12:  # opposite: rotate π about x
+        return np.array([0.0, 1.0, 0.0, 0.0])
+    q = np.array([w, -d[1], d[0], 0.0])
+    return q / np.linalg.norm(q)
+
+
 def closed_chain_qpos(g: DeltaGeometry, position_m: np.ndarray, kinematics: DeltaKinematics | None = None) -> np.ndarray:
     """Every joint of the mechanism with all six loops closed exactly at platform position p (Σ, m).
 
     In the generated model's qpos order: for each chain i, the shoulder angle α_i and the two rod
     ball joints' quaternions (parallel rods, so equal), then the platform's free joint (MuJoCo
-    world position and Σ's orientation, since the platform only translates).
+    world position and Σ's orientation, since the platform only translates). One pose, in the
+    operations the FMU's C plant repeats bit for bit (`closed_chain_states` is the same for many
+    poses, vectorised, equal to rounding).
     """
+    kin = kinematics or DeltaKinematics(g)
     p = np.asarray(position_m, float)
-    return closed_chain_states(g, p.reshape(1, 3), kinematics=kinematics)[0][0]
+    alpha = kin.inverse(p, check=False)
+    qpos: list[np.ndarray] = []
+    for i in range(3):
+        rot = arm_rotation(g, i, alpha[i])
+        u = g.radial_unit(i)
+        rod_dir_base = p + g.platform_radius_m * u - (g.base_radius_m * u + g.arm_length_m * rot[:, 0])
+        q_rod = _quat_from_z(rot.T @ rod_dir_base)
+        qpos += [alpha[i : i + 1], q_rod, q_rod]  # shoulder, rod a, rod b
+    qpos += [base_to_world(g, p), np.array(BASE_QUAT_WORLD)]
+    return np.concatenate(qpos)
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

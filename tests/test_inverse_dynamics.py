@@ -41,7 +41,7 @@ def test_closed_chain_states_are_mujocos_kinematics(plant):
         t = np.array([t0 - h, t0, t0 + h])
         p, v, a = sample(named_trajectory("T1"), t)
         qpos, qvel, qacc = closed_chain_states(plant.geometry, p, v, a)
-        assert np.array_equal(qpos[1], closed_chain_qpos(plant.geometry, p[1]))
+        assert np.allclose(qpos[1], closed_chain_qpos(plant.geometry, p[1]), rtol=0, atol=1e-15)
         d.qpos[:], d.qvel[:] = qpos[1], qvel[1]
         mujoco.mj_forward(m, d)
         rows = 3 * m.neq
