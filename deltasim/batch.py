@@ -46,8 +46,8 @@ from deltasim.robot.folder import RobotFolder
 from deltasim.runconfig import CONTROL_PERIOD_S, RunConfig
 from deltasim.runfiles import RunFiles, check_replaceable, record_failure
 from deltasim.scenarios import PRESETS, Scenario
-from deltasim.simulate import simulate_into
-from deltasim.trajectory import TrajectorySpec
+from deltasim.simulate import describe_stops, simulate_into
+from deltasim.trajectory import Motion
 
 __all__ = [
     "RESULTS_COLUMNS",
@@ -119,6 +119,8 @@ class RunOutcome:
     indexes: dict = field(default_factory=dict)
     log_path: Path | None = None
     metrics_path: Path | None = None
+    stops: str = ""
+    """The mechanical stops a completed run rode (`deltasim.simulate.describe_stops`); empty if none."""
 
     @property
     def ok(self) -> bool:
@@ -160,7 +162,7 @@ def _unique(values: Iterable) -> list:
 
 
 def batch_configs(
-    trajectories: Sequence[TrajectorySpec],
+    trajectories: Sequence[Motion],
     controllers: Sequence[str] = Controller.values(),
     scenarios: Sequence[Scenario] = tuple(PRESETS.values()),
     seed: int = 0,
@@ -241,7 +243,7 @@ def run_job(job: RunJob) -> RunOutcome:
                 raise
         return RunOutcome(*identity, status=RunStatus.OK, reason="", wall_time_s=time.perf_counter() - started,
                           simulated_s=result.steps * config.dt_s, indexes=result.indexes,
-                          log_path=files.log, metrics_path=files.metrics)
+                          log_path=files.log, metrics_path=files.metrics, stops=describe_stops(result.stop_details))
     except DivergenceError as exc:
         status, reason = RunStatus.DIVERGED, str(exc)
     except DeltaSimError as exc:

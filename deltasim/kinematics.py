@@ -217,6 +217,31 @@ class DeltaKinematics:
         _, b, _ = self._a_b(p, np.asarray(alpha_rad, float))
         return np.abs(b) / (self._la * self._lb)
 
+    def rod_angles_rad(self, position_m, alpha_rad=None) -> np.ndarray:
+        """Angle (rad) between each chain's rods and its arm's z axis, shape (..., 3): what the rod
+        ball joints' cone (`DeltaGeometry.ball_cone_deg`) limits.
+
+        The rods of chain i are parallel to p − C_i(α_i) (eq. 10), the arm's z axis is
+        (−sin α_i cos φ_i, −sin α_i sin φ_i, cos α_i) in Σ.
+        """
+        p = np.asarray(position_m, float)
+        alpha = self.inverse(p, check=False) if alpha_rad is None else np.asarray(alpha_rad, float)
+        rod = p[..., None, :] - self.sphere_centres(alpha)
+        s, c = np.sin(alpha), np.cos(alpha)
+        along_z = -s * (rod[..., 0] * self._cos_phi + rod[..., 1] * self._sin_phi) + c * rod[..., 2]
+        return np.arccos(np.clip(along_z / np.linalg.norm(rod, axis=-1), -1.0, 1.0))
+
+    def stop_excess_deg(self, position_m, alpha_rad=None) -> np.ndarray:
+        """How far (deg) poses (..., 3) are beyond each mechanical stop of the geometry, (..., 6): the
+        shoulders 1-3 beyond `shoulder_range_deg`, then the rods of chains 1-3 beyond `ball_cone_deg`;
+        <= 0 where a pose is within them."""
+        p = np.asarray(position_m, float)
+        alpha = self.inverse(p, check=False) if alpha_rad is None else np.asarray(alpha_rad, float)
+        degrees = np.degrees(alpha)
+        low, high = self.geometry.shoulder_range_deg
+        cone = np.degrees(self.rod_angles_rad(p, alpha)) - self.geometry.ball_cone_deg
+        return np.concatenate([np.maximum(low - degrees, degrees - high), cone], axis=-1)
+
     def condition_number(self, position_m, alpha_rad=None) -> np.ndarray:
         """2-norm condition number of J at p (computed from IK if α is not given)."""
         if alpha_rad is None:
@@ -296,6 +321,27 @@ def arm_rotation(g: DeltaGeometry, chain: int, alpha: float) -> np.ndarray:
     return np.column_stack([x_arm, t, z_arm])
 
 
+def _quats_from_z(direction: np.ndarray) -> np.ndarray:
+    """Unit quaternions (w, x, y, z), (N, 4), of the smallest rotations taking +z onto each direction (N, 3)."""
+    d = direction / np.linalg.norm(direction, axis=-1, keepdims=True)
+    w = 1.0 + d[:, 2]
+    q = np.stack([w, -d[:, 1], d[:, 0], np.zeros_like(w)], axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    q[w < 1e-12] = (0.0, 1.0, 0.0, 0.0)  # opposite: rotate π about x
+    return q
+
+
+def _quat_matrices(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (N, 3, 3) of unit quaternions (w, x, y, z), (N, 4)."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
+    ], axis=-2)
+
+
 def _quat_from_z(direction: np.ndarray) -> np.ndarray:
     """Unit quaternion (w, x, y, z) of the smallest rotation taking +z onto `direction`."""
     d = direction / np.linalg.norm(direction)
@@ -311,7 +357,9 @@ def closed_chain_qpos(g: DeltaGeometry, position_m: np.ndarray, kinematics: Delt
 
     In the generated model's qpos order: for each chain i, the shoulder angle α_i and the two rod
     ball joints' quaternions (parallel rods, so equal), then the platform's free joint (MuJoCo
-    world position and Σ's orientation, since the platform only translates).
+    world position and Σ's orientation, since the platform only translates). One pose, in the
+    operations the FMU's C plant repeats bit for bit (`closed_chain_states` is the same for many
+    poses, vectorised, equal to rounding).
     """
     kin = kinematics or DeltaKinematics(g)
     p = np.asarray(position_m, float)
@@ -325,3 +373,85 @@ def closed_chain_qpos(g: DeltaGeometry, position_m: np.ndarray, kinematics: Delt
         qpos += [alpha[i : i + 1], q_rod, q_rod]  # shoulder, rod a, rod b
     qpos += [base_to_world(g, p), np.array(BASE_QUAT_WORLD)]
     return np.concatenate(qpos)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a × b over the last axis (numpy's `cross` costs more in its axis handling than in the products here)."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
+def closed_chain_states(g: DeltaGeometry, position_m: np.ndarray, velocity_m_s: np.ndarray | None = None,
+                        acceleration_m_s2: np.ndarray | None = None, kinematics: DeltaKinematics | None = None
+                        ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """MuJoCo's qpos (N, nq), qvel (N, nv) and qacc (N, nv) of the whole mechanism moving with the
+    platform's p, ṗ, p̈ (Σ, (N, 3) each), every loop closed exactly; qvel (qacc) None without ṗ (p̈).
+    ṗ and p̈ may also be (N, V, 3), V motions through each configuration: then qvel and qacc are (N, V, nv)
+    (the configuration's part is computed once).
+
+    Chain i: the shoulder α_i, α̇_i = J ṗ, α̈_i = J p̈ + J̇ ṗ. Its rods are parallel to
+    w = p − C_i(α_i) (eq. 10), of length L_b, with ẇ = ṗ − C_i' α̇_i and ẅ = p̈ − C_i'' α̇_i² − C_i' α̈_i;
+    each turns with ω_r = d × ḋ (d = w / L_b: no spin about its own axis, which the loops leave
+    free and only its ~4·10⁻⁷ kg·m² spin inertia feels), the arm with ω_a = −α̇_i t_i (its hinge is
+    the arm's −y). A ball joint's qvel is the rod's angular velocity relative to the arm in the
+    rod's frame, R_rᵀ(ω_r − ω_a), its qacc the time derivative of that, R_rᵀ(ω̇_r − ω̇_a + ω_r × ω_a).
+    The platform's free joint: MuJoCo world position and Σ's orientation; world linear velocity and
+    acceleration, no rotation.
+    """
+    kin = kinematics or DeltaKinematics(g)
+    p = np.asarray(position_m, float).reshape(-1, 3)
+    n = len(p)
+    alpha = kin.inverse(p, check=False)
+    moving = velocity_m_s is not None
+    accelerating = moving and acceleration_m_s2 is not None
+    several = velocity_m_s is not None and np.ndim(velocity_m_s) == 3
+    if moving:
+        v = np.asarray(velocity_m_s, float).reshape(n, -1, 3)  # (N, V, 3)
+        p1, alpha1 = p[:, None, :], alpha[:, None, :]
+        alpha_dot = kin.joint_velocity(p1, alpha1, v)
+    if accelerating:
+        a = np.broadcast_to(np.asarray(acceleration_m_s2, float).reshape(n, -1, 3), v.shape)
+        alpha_ddot = kin.joint_acceleration(p1, alpha1, v, alpha_dot, a)
+    centres = kin.sphere_centres(alpha)
+    qpos, qvel, qacc = [], [], []
+    la = g.arm_length_m
+    for i in range(3):
+        u, t = g.radial_unit(i), g.tangent_unit(i)
+        z = np.cross(u, t)
+        c, s = np.cos(alpha[:, i])[:, None], np.sin(alpha[:, i])[:, None]
+        x_arm, z_arm = c * u + s * z, -s * u + c * z
+        arm = np.stack([x_arm, np.broadcast_to(t, x_arm.shape), z_arm], axis=-1)  # Σ ← arm, (N, 3, 3)
+        w = p - centres[:, i, :]
+        q_rod = _quats_from_z(np.einsum("nji,nj->ni", arm, w))
+        qpos += [alpha[:, i:i + 1], q_rod, q_rod]  # shoulder, rod a, rod b
+        if not moving:
+            continue
+        rod = arm @ _quat_matrices(q_rod)  # Σ ← rod
+        length = np.linalg.norm(w, axis=-1, keepdims=True)[:, None, :]
+        d = (w[:, None, :] / length)  # (N, 1, 3)
+        ad = alpha_dot[..., i:i + 1]  # (N, V, 1)
+        w_dot = v - la * z_arm[:, None, :] * ad
+        omega_rod = _cross(d, w_dot / length)
+        omega_arm = -ad * t
+        ball_vel = np.einsum("nji,nvj->nvi", rod, omega_rod - omega_arm)
+        qvel += [ad, ball_vel, ball_vel]
+        if not accelerating:
+            continue
+        add = alpha_ddot[..., i:i + 1]
+        w_ddot = a + la * x_arm[:, None, :] * ad**2 - la * z_arm[:, None, :] * add
+        omega_rod_dot = _cross(d, w_ddot / length)
+        ball_acc = np.einsum("nji,nvj->nvi", rod, omega_rod_dot + add * t + _cross(omega_rod, omega_arm))
+        qacc += [add, ball_acc, ball_acc]
+    qpos += [base_to_world(g, p), np.broadcast_to(np.array(BASE_QUAT_WORLD), (n, 4))]
+    to_world = np.array([1.0, -1.0, -1.0])  # Σ is π about world x: velocities map as (x, −y, −z)
+    if moving:
+        zeros = np.zeros(v.shape)
+        qvel += [v * to_world, zeros]
+    if accelerating:
+        qacc += [a * to_world, zeros]
+    out_vel = np.concatenate(qvel, axis=-1) if moving else None
+    out_acc = np.concatenate(qacc, axis=-1) if accelerating else None
+    if moving and not several:  # (N, 1, nv) -> (N, nv)
+        out_vel = out_vel[:, 0]  # type: ignore[index]
+        out_acc = out_acc[:, 0] if out_acc is not None else None
+    return np.concatenate(qpos, axis=1), out_vel, out_acc

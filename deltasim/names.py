@@ -24,8 +24,10 @@ __all__ = [
     "DynamicModel",
     "GainsPreset",
     "IdentificationMethod",
+    "Interpolation",
     "NameEnum",
     "ParametersPreset",
+    "Quantity",
     "TrajectoryName",
     "VelocitySource",
 ]
@@ -133,3 +135,23 @@ class TrajectoryName(NameEnum):
     T1 = "T1"
     T2 = "T2"
     T3 = "T3"
+
+
+class Interpolation(NameEnum):
+    """How a sampled trajectory is interpolated between its samples (`deltasim.sampled`)."""
+
+    CUBIC = "cubic"
+    """SciPy's `CubicSpline` (not-a-knot ends): C² everywhere, the default."""
+    AKIMA = "akima"
+    """SciPy's `Akima1DInterpolator`: C¹, no overshoot at steps or corners."""
+    LINEAR = "linear"
+    """Straight lines: velocity constant between samples, acceleration zero (jumps at the samples)."""
+
+
+class Quantity(NameEnum):
+    """What `deltasim compare` compares."""
+
+    TORQUE = "torque"
+    """The shoulder torques (N·m at the shoulder, positive lifting the arm in deltasim's files)."""
+    ANGLE = "angle"
+    """The joint angles α (rad, positive downward in deltasim's files)."""

@@ -39,7 +39,7 @@ from deltasim.names import Controller, DerivativeInput, GainsPreset, ParametersP
 from deltasim.outputs import check_name, safe_label
 from deltasim.robot.folder import RobotFolder, is_authors_robot, robot_folder
 from deltasim.scenarios import Scenario
-from deltasim.trajectory import TrajectorySpec
+from deltasim.trajectory import Motion
 
 if TYPE_CHECKING:
     from deltasim.plant import DeltaPlant
@@ -113,7 +113,8 @@ def run_stem(trajectory: str, controller: str, scenario: str = DEFAULT_SCENARIO,
 class RunConfig:
     """Everything that defines one closed-loop run (all of it goes into the log's metadata)."""
 
-    trajectory: TrajectorySpec
+    trajectory: Motion
+    """A planned `TrajectorySpec` or a sampled `deltasim.sampled.SampledTrajectory` (`deltasim.motion`)."""
     controller: str = Controller.FOPID.value
     """A built-in controller (``fopid``, ``iopid``: computed torque with that outer loop) or a
     plug-in spec ``FILE.py:NAME`` / ``package.module:NAME`` (`deltasim.control.plugins`)."""

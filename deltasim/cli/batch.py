@@ -28,10 +28,12 @@ def add_parser(sub) -> None:
         "batch", help="run the robustness batch (trajectories x controllers x conditions) and write results.csv and report.md",
         description="Run every selected trajectory x controller x condition headless in parallel worker processes; "
                     "write each run's MCAP log and metrics file, results.csv, batch.json and report.md into --out. "
-                    f"Exit status {ExitCode.RUN_FAILED:d} if any run failed or diverged (the others still complete).",
+                    f"Exit status {ExitCode.RUN_FAILED:d} if any run failed or diverged (the others still complete), "
+                    f"{ExitCode.AT_STOP:d} if all completed but some rode a mechanical stop.",
     )
     p.add_argument("--traj", nargs="+", default=list(TrajectoryName.values()), metavar="T",
-                   help=f"{TrajectoryName.listing()} or trajectory JSON files (default: %(default)s)")
+                   help=f"{TrajectoryName.listing()}, waypoint JSON files or sampled trajectories (FILE.csv|.json|.npz; docs/trajectories.md) (default: %(default)s)")
+    p.add_argument("--allow-stops", action="store_true", help="run motions whose path reaches a mechanical stop (refused otherwise)")
     p.add_argument("--ctrl", nargs="+", default=list(Controller.values()), metavar="CTRL",
                    help=f"controllers: {Controller.listing()} or FILE.py:NAME / package.module:NAME plug-ins (default: %(default)s)")
     p.add_argument("--ctrl-args", metavar="JSON", default="{}", help="keyword arguments of every plug-in controller, a JSON object (default {})")
@@ -67,12 +69,12 @@ def handle(args: argparse.Namespace) -> ExitCode:
     from deltasim.errors import ConfigError
     from deltasim.executors import make_executor
     from deltasim.kinematics import DeltaKinematics
+    from deltasim.motion import resolve_motion
     from deltasim.robot.folder import robot_folder
-    from deltasim.trajectory import resolve_trajectory
 
     robot = robot_folder(args.robot)
     kinematics = DeltaKinematics(robot.geometry)  # named trajectories must fit this robot's workspace
-    trajectories = [resolve_trajectory(t, kinematics) for t in dict.fromkeys(args.traj)]
+    trajectories = [resolve_motion(t, kinematics, allow_stops=args.allow_stops) for t in dict.fromkeys(args.traj)]
     conditions = args.condition if args.condition is not None else ([] if args.scenario else list(Condition.values()))
     scenarios = [scenario_from_args(args, c) for c in dict.fromkeys(conditions)]
     scenarios += [scenario_from_args(args, None, path) for path in dict.fromkeys(args.scenario)]
@@ -118,4 +120,11 @@ def _run(args: argparse.Namespace, configs, executor) -> ExitCode:
         print(f"deltasim: {len(result.failed)} of {len(result.outcomes)} runs did not complete: "
               + "; ".join(f"{o.run_name} {o.status.value}" for o in result.failed), file=sys.stderr)
         return ExitCode.RUN_FAILED
+    stopped = [o for o in result.outcomes if o.stops]
+    for o in stopped:
+        print(f"deltasim: warning: {o.run_name} rode a mechanical stop: {o.stops}", file=sys.stderr)
+    if stopped:
+        print(f"deltasim: {len(stopped)} of {len(result.outcomes)} runs rode a mechanical stop; their torques are not the motion's "
+              f"(exit status {ExitCode.AT_STOP:d})", file=sys.stderr)
+        return ExitCode.AT_STOP
     return ExitCode.OK
