@@ -28,10 +28,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
 from deltasim.config import read_capped
 from deltasim.errors import GeometryError
+from deltasim.interrupts import interrupts_deferred
+
+with interrupts_deferred():  # trimesh's optional imports catch BaseException: a Ctrl-C must not vanish in them
+    import trimesh
 
 MAX_MESH_BYTES = 64 * 2**20
 """Largest mesh file read (64 MiB, about 1.3 million triangles in binary STL): checked before reading."""

@@ -22,7 +22,6 @@ import math
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
 from deltasim.dynamics import LumpedParameters, MassProperties, lumped_parameters_from
 from deltasim.errors import GeometryError
@@ -32,7 +31,11 @@ from deltasim.geometry import (
     DeltaGeometry,
     base_to_world,
 )
+from deltasim.interrupts import interrupts_deferred
 from deltasim.kinematics import arm_rotation, closed_chain_qpos, home_position_m
+
+with interrupts_deferred():  # trimesh's optional imports catch BaseException: a Ctrl-C must not vanish in them
+    import trimesh
 
 TIMESTEP_S = 0.001
 """Physics step: equal to the 1 kHz control period (see `deltasim/models/delta/README.md`)."""

@@ -1,7 +1,7 @@
 """Safe outputs: names that stay in their folder, files that appear only when whole, one writer at a time.
 
 Every file deltasim writes (logs, metrics, figures, reports, CSV, JSON parameter and gains files,
-videos) goes through this module, which keeps four rules (``docs/outputs.md``):
+videos) goes through this module, which keeps five rules (``docs/outputs.md``):
 
 1. **Names.** A name that reaches a path and comes from a file or the user (a trajectory's
    ``"name"``, a scenario's name) must match `NAME_PATTERN`: ASCII letters, digits and
@@ -19,6 +19,13 @@ videos) goes through this module, which keeps four rules (``docs/outputs.md``):
    while a process writes a run's (or a batch's) files; a second process asking for it fails at
    once with `OutputError`. The kernel drops the lock when its process dies (even by SIGKILL), so
    a lock file left behind by a killed process never blocks the next run.
+5. **Destinations.** Before the first byte, every destination passes `check_destination`: it is
+   not a symbolic link (whatever it points to), not a folder, FIFO or device, not inside the
+   installed deltasim package (its shipped robot and data), and — unless the writer is the run
+   that owns it — not a run's file: a name ending in `RUN_FILE_SUFFIXES` (``.mcap``,
+   ``.metrics.json``, ``.lock``) or a file that holds an MCAP log under any name. So no command's
+   output ever replaces a complete run's log or metrics file, and nothing is written through a
+   link planted in the output folder. Files are created with ``O_NOFOLLOW | O_EXCL``.
 
 JSON is written with ``allow_nan=False``: a non-finite number is refused, naming its key, rather
 than written as the non-standard ``NaN`` / ``Infinity``.
@@ -47,9 +54,13 @@ __all__ = [
     "NAME_CHARACTERS",
     "NAME_PATTERN",
     "PARTIAL_MARK",
+    "RUN_FILE_SUFFIXES",
     "OutputLock",
+    "check_destination",
+    "check_folder_destination",
     "check_name",
     "inside",
+    "installed_package_root",
     "output_folder",
     "partial_path",
     "publishing",
@@ -124,6 +135,8 @@ def output_folder(path: str | os.PathLike, option: str = "--out") -> Path:
     if not text:
         raise ConfigError(f"{option} is empty; give a folder (e.g. {option} runs)")
     folder = Path(text)
+    _check_dot_dot(folder, option)
+    _check_outside_package(folder, option)
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except FileExistsError:
@@ -133,6 +146,136 @@ def output_folder(path: str | os.PathLike, option: str = "--out") -> Path:
     if not folder.is_dir():
         raise ConfigError(f"{option} {folder} exists and is not a folder")
     return folder
+
+
+def _check_dot_dot(folder: Path, option: str) -> None:
+    """Refuse ``a/../b`` when ``a`` does not exist: creating the folder would create ``a`` too, a
+    folder nobody asked for (and ``..`` after a symbolic link is not the lexical parent)."""
+    parts = folder.parts
+    if ".." not in parts:
+        return
+    last = len(parts) - 1 - parts[::-1].index("..")
+    before = Path(*parts[:last])
+    if parts[:last] and not before.is_dir():
+        raise ConfigError(f"{option} {folder}: {before} does not exist, so '..' after it means nothing; "
+                          f"give the folder without '..' (e.g. {option} {os.path.normpath(folder)})")
+
+
+# -- destinations ------------------------------------------------------------------------------
+RUN_FILE_SUFFIXES = (".mcap", ".metrics.json", ".lock")
+"""The endings of a run's own files: its log (complete or ``.partial.mcap``), its metrics file and
+its lock. Only the run that owns them writes them (`check_destination` with ``run_file=True``)."""
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+"""The first bytes of every MCAP file (a run log under any name is recognised by them)."""
+
+
+def installed_package_root() -> Path:
+    """The folder of the deltasim package this process runs (its shipped robot, data and code)."""
+    return Path(__file__).resolve().parent
+
+
+def _check_outside_package(path: Path, option: str) -> None:
+    root = installed_package_root()
+    resolved = path.resolve()
+    if resolved == root or root in resolved.parents:
+        raise OutputError(f"{option} {path} is inside the installed deltasim package ({root}): writing there would "
+                          "change the robot and data every later run uses; choose a folder of your own")
+
+
+def _kind_of(mode: int) -> str:
+    import stat
+
+    if stat.S_ISDIR(mode):
+        return "a folder"
+    if stat.S_ISFIFO(mode):
+        return "a FIFO (named pipe)"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "a device"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    return "not a regular file"
+
+
+def is_run_file_name(name: str) -> bool:
+    """True if a file of this name would be taken for a run's own file (`RUN_FILE_SUFFIXES`)."""
+    return name.endswith(RUN_FILE_SUFFIXES)
+
+
+def check_destination(path: str | os.PathLike, *, run_file: bool = False, what: str = "output") -> Path:
+    """`path` if a file may be written there now, else `OutputError` (one line, naming it and why).
+
+    Refused: a symbolic link at `path` (deltasim never writes through a link, wherever it points);
+    an existing folder, FIFO, device or socket; a path inside the installed deltasim package; and,
+    unless `run_file` (the writer is the run that owns the file), a run's file: a name ending in
+    `RUN_FILE_SUFFIXES`, or an existing file that is an MCAP log. Call it before the first byte
+    (before any work that takes long, too); `publishing` calls it again just before writing.
+    """
+    import stat
+
+    path = Path(path)
+    try:
+        info = os.lstat(path)
+    except FileNotFoundError:
+        info = None
+    except OSError as exc:
+        raise OutputError(f"cannot write {what} {path}: {exc.strerror or exc}") from None
+    if info is not None:
+        if stat.S_ISLNK(info.st_mode):
+            raise OutputError(f"{what} {path} is a symbolic link; deltasim never writes through a link (it would change the "
+                              "file it points to): remove the link or choose another name")
+        if not stat.S_ISREG(info.st_mode):
+            raise OutputError(f"{what} {path} exists and is {_kind_of(info.st_mode)}; give a file name")
+    _check_outside_package(path, what)
+    if run_file:
+        return path
+    if is_run_file_name(path.name):
+        suffix = next(s for s in RUN_FILE_SUFFIXES if path.name.endswith(s))
+        raise OutputError(f"{what} {path}: a name ending in {suffix} is a run's {_RUN_FILE_KINDS[suffix]}; deltasim "
+                          "writes it only for its run (a complete run's files are never replaced by another command's "
+                          "output): choose another name")
+    if info is not None and _starts_with_mcap(path):
+        raise OutputError(f"{what} {path} holds an MCAP run log; deltasim does not replace a log with another command's "
+                          "output: choose another name")
+    return path
+
+
+_RUN_FILE_KINDS = {".mcap": "log", ".metrics.json": "metrics file", ".lock": "lock file"}
+
+
+def _starts_with_mcap(path: Path) -> bool:
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    except OSError:
+        return False
+    try:
+        return os.read(fd, len(MCAP_MAGIC)) == MCAP_MAGIC
+    except OSError:
+        return False
+    finally:
+        os.close(fd)
+
+
+def check_folder_destination(path: str | os.PathLike, option: str = "--out") -> Path:
+    """`path` if a folder may be written (or replaced) there: not a file or other non-folder, not
+    inside the installed deltasim package, no ``a/../b`` over a missing ``a``; else `ConfigError` /
+    `OutputError`."""
+    import stat
+
+    path = Path(path)
+    if not os.fspath(path):
+        raise ConfigError(f"{option} is empty; give a folder")
+    _check_dot_dot(path, option)
+    _check_outside_package(path, option)
+    try:
+        info = os.stat(path)
+    except FileNotFoundError:
+        return path
+    except OSError as exc:
+        raise OutputError(f"{option} {path}: {exc.strerror or exc}") from None
+    if not stat.S_ISDIR(info.st_mode):
+        raise OutputError(f"{option} {path} exists and is {_kind_of(info.st_mode) if not stat.S_ISREG(info.st_mode) else 'a file'}, "
+                          "not a folder")
+    return path
 
 
 # -- whole files only --------------------------------------------------------------------------
@@ -173,15 +316,17 @@ def remove_quietly(path: str | os.PathLike) -> None:
 
 
 @contextmanager
-def publishing(path: str | os.PathLike, action: str = "write") -> Iterator[Path]:
+def publishing(path: str | os.PathLike, action: str = "write", *, run_file: bool = False) -> Iterator[Path]:
     """Yield a temporary path beside `path`; when the block ends without an exception, rename it onto `path`.
 
+    `path` is checked first (`check_destination`; `run_file` for a run's own log or metrics file).
     The block writes the whole file to the yielded path (any tool, any format). On an exception
     (Ctrl-C included) the temporary file is removed and `path` is left as it was. An `OSError`
     becomes `FileAccessError` naming `path`. The data are flushed to disk (fsync) before the
     rename, so the new name never points at a file whose data are still in flight.
     """
     path = Path(path)
+    check_destination(path, run_file=run_file)
     temporary = _temporary_path(path)
     try:
         yield temporary
@@ -200,7 +345,7 @@ def publishing(path: str | os.PathLike, action: str = "write") -> Iterator[Path]
 
 def _fsync(path: Path) -> None:
     try:
-        fd = os.open(path, os.O_RDONLY)
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
     except FileNotFoundError:
         raise  # the block did not write the file: a bug in the caller, let it show
     try:
@@ -212,23 +357,23 @@ def _fsync(path: Path) -> None:
         os.close(fd)
 
 
-def write_bytes(path: str | os.PathLike, data: bytes, action: str = "write") -> Path:
+def write_bytes(path: str | os.PathLike, data: bytes, action: str = "write", *, run_file: bool = False) -> Path:
     """Write `data` to `path` whole (temporary file, then rename); returns `path`."""
     path = Path(path)
-    with publishing(path, action) as temporary:
-        fd = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    with publishing(path, action, run_file=run_file) as temporary:
+        fd = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o666)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
     return path
 
 
-def write_text(path: str | os.PathLike, text: str, action: str = "write") -> Path:
+def write_text(path: str | os.PathLike, text: str, action: str = "write", *, run_file: bool = False) -> Path:
     """Write `text` (UTF-8) to `path` whole; returns `path`."""
-    return write_bytes(path, text.encode("utf-8"), action)
+    return write_bytes(path, text.encode("utf-8"), action, run_file=run_file)
 
 
 def write_json(path: str | os.PathLike, document: Any, action: str = "write", indent: int | None = 2,
-               sort_keys: bool = False) -> Path:
+               sort_keys: bool = False, *, run_file: bool = False) -> Path:
     """Write `document` as JSON to `path` whole, with a final newline; returns `path`.
 
     Raises
@@ -242,7 +387,7 @@ def write_json(path: str | os.PathLike, document: Any, action: str = "write", in
     except ValueError:
         where = _first_non_finite(document)
         raise ConfigError(f"refusing to write {path}: {where or 'a value'} is not a finite number") from None
-    return write_text(path, text + "\n", action)
+    return write_text(path, text + "\n", action, run_file=run_file)
 
 
 def _first_non_finite(value: Any, where: str = "") -> str | None:
@@ -286,10 +431,13 @@ class OutputLock:
     def acquire(self) -> OutputLock:
         if self._fd is not None:
             raise RuntimeError(f"{self.path} is already held by this object")
+        check_destination(self.path, run_file=True, what="lock file")
         while True:
             try:
-                fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK, 0o666)
             except OSError as exc:
+                if exc.errno == errno.ELOOP:  # a link planted since the check
+                    raise OutputError(f"lock file {self.path} is a symbolic link; deltasim never writes through a link") from None
                 raise FileAccessError(f"cannot create the lock file {self.path}: {exc.strerror or exc}") from exc
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)

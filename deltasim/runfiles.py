@@ -27,7 +27,15 @@ from typing import Any
 
 from deltasim.config import read_json_file
 from deltasim.errors import ConfigError, DeltaSimError, OutputError
-from deltasim.outputs import OutputLock, inside, partial_path, remove_quietly, remove_stale_temporaries, write_json
+from deltasim.outputs import (
+    OutputLock,
+    check_destination,
+    inside,
+    partial_path,
+    remove_quietly,
+    remove_stale_temporaries,
+    write_json,
+)
 from deltasim.runconfig import RunConfig, run_stem, setting_differences, settings_from_metadata
 
 __all__ = [
@@ -72,7 +80,7 @@ class RunFiles:
     @property
     def partial_log(self) -> Path:
         """Where the log is while the run runs, and stays if it does not complete."""
-        return partial_path(self.log)
+        return inside(self.folder, partial_path(self.log).name)
 
     @property
     def partial_metrics(self) -> Path:
@@ -88,6 +96,13 @@ class RunFiles:
 
     def lock(self) -> OutputLock:
         return OutputLock(self.folder, self.stem, f"run {self.stem}")
+
+    def check_destinations(self) -> None:
+        """Refuse (`OutputError`) before the first byte if any of the run's files could not be written
+        safely: a symbolic link or a non-regular file where its log, partial log or metrics go
+        (`deltasim.outputs.check_destination`)."""
+        for path in (self.log, self.partial_log, self.metrics, self.partial_metrics):
+            check_destination(path, run_file=True, what=f"run {self.stem}'s file")
 
 
 def read_metrics_file(path: str | Path) -> dict | None:
@@ -140,6 +155,7 @@ def check_replaceable(files: RunFiles, settings: Mapping[str, Any]) -> None:
 @contextmanager
 def claim(files: RunFiles, settings: Mapping[str, Any]) -> Iterator[RunFiles]:
     """Hold the run's lock and check that its files may be replaced (`check_replaceable`) for the block."""
+    files.check_destinations()
     with files.lock():
         remove_stale_temporaries(files.log, files.metrics, files.partial_log, files.partial_metrics)  # of a run killed by SIGKILL
         check_replaceable(files, settings)
@@ -150,7 +166,7 @@ def claim(files: RunFiles, settings: Mapping[str, Any]) -> Iterator[RunFiles]:
 def write_metrics(path: str | Path, config: RunConfig, settings: Mapping[str, Any], results: Mapping[str, Any]) -> Path:
     """`<run>.metrics.json`: the run's identity and settings (`RunConfig.metrics_identity`) and its
     `results` (``complete``, ``indexes`` with the keys of paper_results.csv, ...)."""
-    return write_json(path, {**config.metrics_identity(settings), **results}, sort_keys=True)
+    return write_json(path, {**config.metrics_identity(settings), **results}, sort_keys=True, run_file=True)
 
 
 def write_failed_metrics(config: RunConfig, path: str | Path, status: str, reason: str, settings: Mapping[str, Any]) -> Path:

@@ -528,6 +528,7 @@ def simulate_into(files: RunFiles, config: RunConfig, settings: Mapping[str, Any
 
     simulate_run = simulate if runner is None else runner
     settings = config.settings(options.get("plant")) if settings is None else settings
+    files.check_destinations()  # before the first byte: no link, FIFO or folder where a file goes
     check_replaceable(files, settings)
     try:
         result = simulate_run(config, log_path=files.log, **options)

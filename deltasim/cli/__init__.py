@@ -16,10 +16,22 @@ for their defaults; each handler imports what its command needs when it runs.
 
 from __future__ import annotations
 
+import io
 import os
 import sys
 
 INTERRUPTED_MESSAGE = "deltasim: interrupted (logs written so far are kept, marked incomplete)"
+"""What Ctrl-C prints in the commands that write run logs (run, batch, campaign)."""
+INTERRUPTED_NO_LOG_MESSAGE = "deltasim: interrupted (files are written whole or not at all: none is left half-written)"
+"""What it prints in the others."""
+LOG_WRITING_COMMANDS = ("run", "batch", "campaign")
+
+
+def _interrupted_message(argv) -> str:
+    """The Ctrl-C line for the command named in `argv` (None: ``sys.argv[1:]``)."""
+    words = list(sys.argv[1:] if argv is None else argv)
+    command = next((w for w in words if not w.startswith("-")), None)
+    return INTERRUPTED_MESSAGE if command is None or command in LOG_WRITING_COMMANDS else INTERRUPTED_NO_LOG_MESSAGE
 
 try:  # Ctrl-C while the command line is still being imported: one line and 130, not a traceback
     import argparse
@@ -35,7 +47,7 @@ except (KeyboardInterrupt, ImportError) as _exc:
     import multiprocessing
 
     if multiprocessing.parent_process() is None and "--multiprocessing-fork" not in sys.argv:  # a batch worker says nothing: its parent does
-        print(INTERRUPTED_MESSAGE, file=sys.stderr)
+        print(_interrupted_message(None), file=sys.stderr)
     raise SystemExit(130) from None
 
 __all__ = ["ExitCode", "build_parser", "main"]
@@ -61,22 +73,30 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     Usage errors, ``--help`` and ``--version`` end in argparse's `SystemExit` (status 2, 0, 0).
     Ctrl-C anywhere (building the parser, a handler, reporting an error) is one line and
-    `ExitCode.INTERRUPTED`.
+    `ExitCode.INTERRUPTED`. Run as the console script (`argv` None), a Ctrl-C after the command
+    has finished (while the interpreter shuts down, where Python would die of the signal without
+    a word) is ignored: the command's files are complete and its status stands.
     """
-    with _interrupts_witnessed() as interrupted:
-        try:
-            return _main(argv, interrupted)
-        except KeyboardInterrupt:
-            _traceback_if_asked()
-            print(INTERRUPTED_MESSAGE, file=sys.stderr)
-            return ExitCode.INTERRUPTED
+    console = argv is None
+    try:
+        with _interrupts_witnessed(ignore_afterwards=console) as interrupted:
+            try:
+                return _main(argv, interrupted, _ignore_interrupts if console else None)
+            except KeyboardInterrupt:
+                _traceback_if_asked()
+                print(_interrupted_message(argv), file=sys.stderr)
+                return ExitCode.INTERRUPTED
+    except KeyboardInterrupt:  # in the instant between the command's end and the handler's removal
+        print(_interrupted_message(argv), file=sys.stderr)
+        return ExitCode.INTERRUPTED
 
 
 @contextmanager
-def _interrupts_witnessed() -> Iterator[list[int]]:
+def _interrupts_witnessed(ignore_afterwards: bool = False) -> Iterator[list[int]]:
     """SIGINT raises KeyboardInterrupt as Python's own handler does, and is also noted in the list
     yielded: a C extension being imported (numpy) can turn the KeyboardInterrupt into an ImportError
-    that does not even mention it. The previous handler is back afterwards (tests call `main`)."""
+    that does not even mention it. The previous handler is back afterwards (tests call `main`), or
+    SIGINT is ignored from then on with `ignore_afterwards` (the console script, about to exit)."""
     import signal
     import threading
 
@@ -93,18 +113,34 @@ def _interrupts_witnessed() -> Iterator[list[int]]:
     try:
         yield seen
     finally:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGINT, signal.SIG_IGN if ignore_afterwards else signal.default_int_handler)
 
 
-def _main(argv: Sequence[str] | None, interrupted: list[int]) -> int:
-    from deltasim.errors import DeltaSimError, DivergenceError
+def _ignore_interrupts() -> None:
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _main(argv: Sequence[str] | None, interrupted: list[int], finished=None) -> int:
+    from deltasim.errors import ControllerError, DeltaSimError, DivergenceError
 
     args = build_parser().parse_args(argv)
-    with _notes_to_stderr(), _opengl_unless_drawing(getattr(args, "renders", False)):
+    with _notes_to_stderr(), _opengl_unless_drawing(getattr(args, "renders", False)), _stdout_failures_deferred() as stdout:
         try:
             code = args.handler(args)
-            sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
+            if finished is not None:  # the command is done: a Ctrl-C now is too late to stop anything
+                finished()
+            stdout.flush()  # a closed pipe or a full disk shows here, not at interpreter exit
+            if stdout.failure is not None:
+                return _stdout_failed(stdout.failure, code)
             return int(code)
+        except ControllerError as exc:
+            _traceback_if_asked()
+            _say(f"run stopped: {_first_line(exc)} (the log written so far is kept, marked incomplete)")
+            return ExitCode.RUN_FAILED
         except DivergenceError as exc:
             _traceback_if_asked()
             _say(f"run diverged: {_first_line(exc)} (the log written so far is kept, marked incomplete)")
@@ -119,12 +155,67 @@ def _main(argv: Sequence[str] | None, interrupted: list[int]) -> int:
         except Exception as exc:  # a bug, not a user error: one line unless asked for more
             if interrupted or _caused_by_interrupt(exc):  # Ctrl-C inside a C extension's import comes back as ImportError
                 _traceback_if_asked()
-                print(INTERRUPTED_MESSAGE, file=sys.stderr)
+                print(_interrupted_message(argv), file=sys.stderr)
                 return ExitCode.INTERRUPTED
             shown = _traceback_if_asked()
             _say(f"internal error: {type(exc).__name__}: {_first_line(exc)}"
                  + ("" if shown else " (DELTASIM_TRACEBACK=1 shows where)"))
             return ExitCode.INTERNAL
+
+
+class _DeferredStdout:
+    """sys.stdout while a command runs: a write or flush that fails (a reader that went away, a full
+    disk, ``> /dev/full``) is remembered and the rest of the output discarded, so the command still
+    finishes what it writes to files (nothing computed is lost to a closed pipe); `main` reports
+    the failure once the command is done."""
+
+    def __init__(self, stream):
+        self._stream = stream
+        self.failure: OSError | None = None
+
+    def write(self, text: str) -> int:
+        if self.failure is None:
+            try:
+                return self._stream.write(text)
+            except OSError as exc:
+                self.failure = exc
+        return len(text)
+
+    def flush(self) -> None:
+        if self.failure is None:
+            try:
+                self._stream.flush()
+            except OSError as exc:
+                self.failure = exc
+
+    def __getattr__(self, name: str):
+        return getattr(self._stream, name)
+
+
+@contextmanager
+def _stdout_failures_deferred() -> Iterator[_DeferredStdout]:
+    real = sys.stdout
+    guarded = _DeferredStdout(real)
+    sys.stdout = guarded  # type: ignore[assignment]
+    try:
+        yield guarded
+    finally:
+        if sys.stdout is guarded:
+            sys.stdout = real
+        if guarded.failure is not None:
+            _discard_stdout()  # what is still buffered cannot be written either, not even at exit
+
+
+def _stdout_failed(failure: OSError, code: int) -> int:
+    """The status of a command whose standard output failed: a closed pipe is the reader's choice
+    (141, quiet); any other failure (a full disk) is one line and status 2, unless the command
+    itself failed (its status wins)."""
+    if code != ExitCode.OK:
+        return int(code)
+    if isinstance(failure, BrokenPipeError):
+        return ExitCode.PIPE_CLOSED
+    _say(f"error: cannot write to standard output: {failure.strerror or failure}")
+    return ExitCode.INPUT
 
 
 @contextmanager
@@ -181,11 +272,13 @@ def _traceback_if_asked() -> bool:
 
 
 def _discard_stdout() -> None:
-    # Python flushes stdout again at exit; point it at /dev/null so that flush cannot fail too.
+    # Python flushes stdout again at exit; point it at /dev/null so that flush cannot fail too,
+    # and drop what is still buffered (it could not be written either).
     try:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
-    except (OSError, ValueError, AttributeError):  # not a real file (a test's capture): nothing to do
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError, io.UnsupportedOperation):  # not a real file (a test's capture): nothing to do
         pass
 
 

@@ -17,6 +17,7 @@ import numpy as np
 import orjson
 from mcap.opcode import Opcode
 
+from deltasim.outputs import MCAP_MAGIC as MCAP_MAGIC  # the first bytes of an MCAP file; outputs recognises a log by them
 from deltasim.record import (
     FIELDS_BY_TOPIC,
     TOPIC_DESCRIPTIONS,
@@ -31,8 +32,6 @@ try:
     import lz4.frame as lz4_frame
 except ImportError:  # pragma: no cover
     lz4_frame = None
-
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
 METADATA_TOPIC = "/metadata"

@@ -96,6 +96,29 @@ def _library_identifier() -> str:
         return "deltasim"
 
 
+def _open_for_writing(path: str):
+    """The partial log opened for writing, truncated; never through a symbolic link, never a FIFO or
+    device (`LogError` then, before the first byte)."""
+    import errno
+    import stat
+
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK, 0o666)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise LogError(f"{path} is a symbolic link; deltasim never writes a log through a link: remove it") from None
+        raise LogError(f"cannot write the log {path}: {exc.strerror or exc}") from None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise LogError(f"{path} exists and is not a regular file; remove it or use another --out")
+        os.set_blocking(fd, True)
+        os.ftruncate(fd, 0)
+        return os.fdopen(fd, "wb")
+    except BaseException:
+        os.close(fd)
+        raise
+
+
 class RunLogWriter:
     """Writer of one run's MCAP log, called once per control step by the closed loop.
 
@@ -165,7 +188,7 @@ class RunLogWriter:
         self._chunk_size = int(chunk_size)
         self._flush_period_ns = int(round(flush_period_s * NS_PER_S))
         self._deadline_ns = self._flush_period_ns
-        self._stream = open(self.partial_path, "wb")
+        self._stream = _open_for_writing(self.partial_path)
         # Chunk compression and file writes run on one background thread, in submission order:
         # zstd and file I/O release the GIL, so they overlap the simulation's next steps.
         self._io = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap-writer")
