@@ -36,7 +36,7 @@ from pathlib import Path
 
 from deltasim.config import read_json_file
 from deltasim.control.plugins import ControllerSpec
-from deltasim.errors import ConfigError, DeltaSimError, DivergenceError, user_file
+from deltasim.errors import ConfigError, ControllerRaised, DeltaSimError, DivergenceError, user_file
 from deltasim.executors import Executor, SerialExecutor
 from deltasim.metrics import flatten, read_numeric_csv
 from deltasim.names import Condition, Controller, DerivativeInput, GainsPreset, ParametersPreset
@@ -242,6 +242,8 @@ def run_job(job: RunJob) -> RunOutcome:
         return RunOutcome(*identity, status=RunStatus.OK, reason="", wall_time_s=time.perf_counter() - started,
                           simulated_s=result.steps * config.dt_s, indexes=result.indexes,
                           log_path=files.log, metrics_path=files.metrics)
+    except ControllerRaised as exc:  # the controller's code failed (raised, sys.exit): not a divergence
+        status, reason = RunStatus.FAILED, str(exc)
     except DivergenceError as exc:
         status, reason = RunStatus.DIVERGED, str(exc)
     except DeltaSimError as exc:

@@ -66,6 +66,12 @@ class ControllerError(DivergenceError):
     torque): the run stops like a divergence, its log kept and marked incomplete."""
 
 
+class ControllerRaised(ControllerError):
+    """A user's controller raised an exception or tried to end the process (``sys.exit``) during a
+    run: its code failed, not the closed loop. The run stops the same way (log kept, marked
+    incomplete); batches and campaigns report it as failed, not diverged."""
+
+
 class TuningError(DeltaSimError, ValueError):
     """Controller specifications that cannot be met."""
 

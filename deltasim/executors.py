@@ -224,11 +224,25 @@ def default_jobs() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+MAX_WORKERS_PER_CPU = 4
+"""Local worker processes are capped at this many per CPU: each is a Python process of about
+200 MB with a dozen open files, and workers beyond the CPUs only wait for them."""
+
+
+def check_local_workers(n: int, option: str = "--jobs") -> int:
+    """`n` if that many local worker processes make sense here, else `ConfigError` with the cap and why."""
+    cap = MAX_WORKERS_PER_CPU * default_jobs()
+    if n < 1:
+        raise ConfigError(f"{option} must be >= 1, got {n}")
+    if n > cap:
+        raise ConfigError(f"{option} {n}: at most {cap} local worker processes here ({MAX_WORKERS_PER_CPU} per CPU, "
+                          f"{default_jobs()} CPUs): each is a Python process of about 200 MB and more than the CPUs only wait")
+    return n
+
+
 def make_executor(jobs: int | None) -> Executor:
     """`SerialExecutor` for one job, else a `ProcessExecutor` with `jobs` workers (None: all CPUs)."""
-    jobs = default_jobs() if jobs is None else int(jobs)
-    if jobs < 1:
-        raise ConfigError(f"--jobs must be >= 1, got {jobs}")
+    jobs = default_jobs() if jobs is None else check_local_workers(int(jobs))
     return SerialExecutor() if jobs == 1 else ProcessExecutor(jobs)
 
 
@@ -257,7 +271,8 @@ class DaskExecutor:
 
     Without `scheduler` it starts a local cluster of `workers` processes (default: the CPUs this
     process may use), one thread each, on 127.0.0.1, without a dashboard unless
-    `dashboard_address` is given, and stops it in `close`. With `scheduler`
+    `dashboard_address` is given, its workers' scratch space in `local_directory` (default:
+    Dask's, in the system temp folder), and stops it in `close`. With `scheduler`
     (``tcp://HOST:PORT``) it connects to that cluster and leaves it running; its workers must
     have this version of deltasim installed (checked when connecting) and see the files the jobs
     name (trajectory and plug-in files, and for ``deltasim batch`` the output folder).
@@ -280,30 +295,32 @@ class DaskExecutor:
     """
 
     def __init__(self, scheduler: str | None = None, workers: int | None = None, dashboard_address: str | None = None,
-                 connect_timeout_s: float = 10.0):
+                 connect_timeout_s: float = 10.0, local_directory: str | os.PathLike | None = None):
         from deltasim.campaign import require
 
         distributed = require("distributed", "the Dask engine")
         self._cluster: Any = None
         self._client: Any = None
         if scheduler is None:
-            n = default_jobs() if workers is None else int(workers)
-            if n < 1:
-                raise ConfigError(f"number of Dask workers must be >= 1, got {workers!r}")
+            n = default_jobs() if workers is None else check_local_workers(int(workers), "--workers")
             if dashboard_address is not None:
                 require("bokeh", "the Dask dashboard", install="'bokeh>=3.1'")
             # Without a dashboard the scheduler still serves HTTP (health, metrics): on a free
             # loopback port, not on 8787 where another cluster may be.
-            # Its logs only from ERROR up: on Ctrl-C the workers' cancelled tasks and the nannies'
-            # "still alive, killing" would print pages of warnings for an expected stop. The workers'
+            # Its logs only from CRITICAL up: on Ctrl-C the workers' cancelled tasks and the nannies'
+            # "still alive, killing" would print pages of warnings for an expected stop, and a task whose
+            # workers all died is reported by the caller (one line), not by the scheduler's log. The workers'
             # statistical profiler (a stack sample every 10 ms) is off: with it the tasks took 11 %
             # more CPU time than in a process pool, without it 0-6 % (scripts/bench.py, section 10).
             import dask
 
-            with dask.config.set(WORKER_CONFIG):
+            config = dict(WORKER_CONFIG)
+            if local_directory is not None:  # Dask's lock files and spill space too, not only the workers'
+                config["temporary-directory"] = os.fspath(local_directory)
+            with dask.config.set(config):
                 self._cluster = distributed.LocalCluster(
-                    n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", silence_logs=logging.ERROR,
-                    dashboard_address=dashboard_address,
+                    n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", silence_logs=logging.CRITICAL,
+                    dashboard_address=dashboard_address, local_directory=None if local_directory is None else os.fspath(local_directory),
                     scheduler_kwargs={} if dashboard_address is not None else {"dashboard": False, "dashboard_address": "127.0.0.1:0"},
                 )
             self._client = distributed.Client(self._cluster)

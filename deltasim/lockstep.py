@@ -22,7 +22,7 @@ import numpy as np
 
 from deltasim.control.ctc import planned_state
 from deltasim.control.gains import load_gains, make_controller
-from deltasim.errors import ConfigError, DeltaSimError, DivergenceError
+from deltasim.errors import ConfigError, ControllerRaised, DeltaSimError, DivergenceError
 from deltasim.geometry import DeltaGeometry
 from deltasim.metrics import performance_indexes_from_sums, square_sums
 from deltasim.names import Controller, VelocitySource
@@ -78,6 +78,8 @@ def run_single(config: RunConfig) -> RunSummary:
     """Simulate one run without a log and summarise it; a divergence or bad input is a status."""
     try:
         return summarize(simulate(config))
+    except ControllerRaised as exc:  # the controller's code failed: the run could not run, it did not diverge
+        return RunSummary(status=RunStatus.FAILED, reason=str(exc).splitlines()[0], steps=int(round(exc.time_s / config.dt_s)))
     except DivergenceError as exc:
         return RunSummary(status=RunStatus.DIVERGED, reason=str(exc).splitlines()[0], steps=int(round(exc.time_s / config.dt_s)))
     except DeltaSimError as exc:

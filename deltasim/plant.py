@@ -15,6 +15,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -199,6 +200,9 @@ class DeltaPlant:
         drawn (`PlantBatch`), whose physics is the same.
     substeps
         Physics steps per `step` call (the control period is ``substeps * model timestep``).
+    model_files
+        The model folder's files by relative path (``scene.xml``, ``delta.xml``, ``assets/*.stl``),
+        compiled from memory instead of `model_dir` (a description being checked: nothing written).
     """
 
     def __init__(
@@ -212,6 +216,7 @@ class DeltaPlant:
         shoulder_coulomb_nm: float = 0.0,
         loop_sensors: bool = False,
         textures: bool = True,
+        model_files: Mapping[str, bytes] | None = None,
     ):
         if not (math.isfinite(payload_kg) and payload_kg >= 0):
             raise ConfigError(f"payload mass must be >= 0 kg, got {payload_kg!r}")
@@ -220,14 +225,19 @@ class DeltaPlant:
                 raise ConfigError(f"{name} must be >= 0, got {value!r}")
         if int(substeps) < 1:
             raise ConfigError(f"substeps must be >= 1, got {substeps!r}")
-        scene = Path(shipped_model_dir() if model_dir is None else model_dir) / "scene.xml"
-        if not scene.is_file():
-            raise ConfigError(f"model not found: {scene} (run scripts/build_model.py)")
         self.geometry = geometry
         self.kinematics = DeltaKinematics(geometry)
         self.payload_kg = float(payload_kg)
         self.substeps = int(substeps)
-        self.model = _compile(scene, payload_kg, payload_offset_m, loop_sensors, textures)
+        if model_files is not None:  # a model not written anywhere (checking a description): compiled from memory
+            if payload_kg > 0 or loop_sensors or not textures or model_dir is not None:
+                raise ValueError("model_files compiles the model as it is: no payload, loop sensors, texture stripping or model_dir")
+            self.model = mujoco.MjModel.from_xml_string(model_files["scene.xml"].decode(), assets=dict(model_files))
+        else:
+            scene = Path(shipped_model_dir() if model_dir is None else model_dir) / "scene.xml"
+            if not scene.is_file():
+                raise ConfigError(f"model not found: {scene} (run scripts/build_model.py)")
+            self.model = _compile(scene, payload_kg, payload_offset_m, loop_sensors, textures)
         m = self.model
         self._shoulder_qpos = np.array([m.jnt_qposadr[m.joint(f"shoulder{i}").id] for i in (1, 2, 3)])
         self._shoulder_dof = np.array([m.jnt_dofadr[m.joint(f"shoulder{i}").id] for i in (1, 2, 3)])

@@ -34,7 +34,7 @@ from deltasim.control.ctc import ComputedTorque
 from deltasim.control.gains import make_controller
 from deltasim.control.interface import PlannedController, Reference, Sensors
 from deltasim.control.plugins import load_controller, parse_controller_args
-from deltasim.errors import ConfigError, ControllerError, DeltaSimError, DivergenceError
+from deltasim.errors import ConfigError, ControllerError, ControllerRaised, DeltaSimError, DivergenceError
 from deltasim.foxglove import TF_RATE_HZ
 from deltasim.metrics import performance_indexes
 from deltasim.names import Controller, VelocitySource
@@ -385,6 +385,8 @@ class _PlainController:
 
     def torque_at(self, k: int, alpha_rad: np.ndarray, alpha_dot_rad_s: np.ndarray) -> np.ndarray:
         value = self._call("torque", k, *self.records(k, alpha_rad, alpha_dot_rad_s))
+        if np.iscomplexobj(value) or any(isinstance(v, complex) for v in (value if isinstance(value, list | tuple) else ())):
+            self._fail(k, f"returned complex torques {value!r}; a torque is a real number (N·m)")
         try:
             torque = np.asarray(value, dtype=float)
         except (TypeError, ValueError):
@@ -399,13 +401,17 @@ class _PlainController:
     def _call(self, method: str, k: int, sensors: Sensors, reference: Reference):
         try:
             return getattr(self.controller, method)(sensors, reference)
-        except Exception as exc:  # the user's code
+        except KeyboardInterrupt:  # Ctrl-C is the user's, not the controller's
+            raise
+        except SystemExit as exc:  # sys.exit() in the user's code ends the run, not the process
+            self._fail(k, f"called sys.exit({exc.code!r}) in {method}()", raised=True)
+        except BaseException as exc:  # the user's code: anything it raises stops the run with one line
             self._fail(k, f"raised {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}".rstrip(": ")
-                       + f" in {method}()")
+                       + f" in {method}()", raised=True)
 
-    def _fail(self, k: int, what: str):
+    def _fail(self, k: int, what: str, raised: bool = False):
         t = float(self._t[k])
-        raise ControllerError(f"controller {self.label} {what} at step {k} (t = {t:.3f} s)", t)
+        raise (ControllerRaised if raised else ControllerError)(f"controller {self.label} {what} at step {k} (t = {t:.3f} s)", t)
 
 
 def build_controller(config: RunConfig, plant: DeltaPlant, reference: JointReference,
@@ -533,7 +539,7 @@ def simulate_into(files: RunFiles, config: RunConfig, settings: Mapping[str, Any
     try:
         result = simulate_run(config, log_path=files.log, **options)
     except DivergenceError as exc:  # a ControllerError too: the type is kept, the message names the partial log
-        record_failure(files, config, "diverged", str(exc), settings)
+        record_failure(files, config, "failed" if isinstance(exc, ControllerRaised) else "diverged", str(exc), settings)
         exc.args = (f"{exc}; partial log {files.partial_log}", *exc.args[1:])
         raise
     except KeyboardInterrupt:

@@ -34,8 +34,10 @@ for ``deltasim replay``; the logs of the other runs (``.mcap``) only with
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
+import shutil
 import tempfile
 import time
 from collections import Counter
@@ -102,6 +104,9 @@ class ChunkTask:
     values: tuple[dict, ...]
     """Each sample's drawn parameter values, by key."""
     keep_logs: bool = False
+    scratch_dir: str | None = None
+    """Where a worker writes a log before sending it back: the campaign's ``logs/`` folder when the
+    worker sees it (a local cluster), else (a remote worker without it) the worker's temp folder."""
 
     @property
     def part_name(self) -> str:
@@ -138,7 +143,7 @@ def run_chunk(task: ChunkTask) -> ChunkResult:
     for config, sample, values, summary in zip(task.configs, task.samples, task.values, summaries):
         name = ""
         if summary.status == RunStatus.DIVERGED or (task.keep_logs and summary.status == RunStatus.OK):
-            data, complete = _logged_run(config)
+            data, complete = _logged_run(config, task.scratch_dir)
             if data:
                 name = log_name(task.trajectory, task.controller, sample)
                 name = name if complete else partial_path(name).name  # an incomplete log says so in its name
@@ -147,12 +152,14 @@ def run_chunk(task: ChunkTask) -> ChunkResult:
     return ChunkResult(task.key, rows, logs, time.perf_counter() - started, time.process_time() - cpu_started)
 
 
-def _logged_run(config: RunConfig) -> tuple[bytes, bool]:
+def _logged_run(config: RunConfig, scratch_dir: str | None = None) -> tuple[bytes, bool]:
     """(the MCAP log of `config` run again with a log, whether it is complete): a diverged run's log
-    is cut where it diverged and left under its partial name (`deltasim.outputs.partial_path`)."""
+    is cut where it diverged and left under its partial name (`deltasim.outputs.partial_path`).
+    Written in a hidden folder of `scratch_dir` (see `ChunkTask.scratch_dir`) and removed."""
     from deltasim.simulate import simulate
 
-    with tempfile.TemporaryDirectory(prefix="deltasim-campaign-") as folder:
+    where = scratch_dir if scratch_dir is not None and Path(scratch_dir).is_dir() else None
+    with tempfile.TemporaryDirectory(prefix=".run-", suffix=".tmp-scratch", dir=where) as folder:
         path = Path(folder) / "run.mcap"
         with contextlib.suppress(DeltaSimError):  # the divergence again: the log is closed, marked incomplete
             simulate(config, log_path=path)
@@ -321,6 +328,14 @@ def _difference(recorded: dict, spec: dict) -> str:
     return "deltasim version"
 
 
+def _why_lost(exc: BaseException) -> str:
+    """One line on why the engine lost a task."""
+    if type(exc).__name__ == "KilledWorker":  # Dask's: the worker process died under the task, every time it was tried
+        return ("every worker process that ran it died (a plug-in controller that ends its process, e.g. os._exit, "
+                "or memory exhausted); Dask stopped retrying it")
+    return f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}".rstrip(": ")
+
+
 def check_folder(spec: CampaignSpec, out_dir: str | Path, resume: bool) -> dict:
     """The manifest of `out_dir` ({} if new) if `spec` may run there; else a `ConfigError` saying why.
 
@@ -372,14 +387,17 @@ def run_campaign(spec: CampaignSpec, out_dir: str | Path, executor: Executor, *,
         parts = out / PARTS_DIR
         existing = {p.name for p in parts.glob("part-*.parquet")}
         for stale in (*parts.glob(TEMPORARY_GLOB), *(out / LOGS_DIR).glob(TEMPORARY_GLOB), *out.glob(TEMPORARY_GLOB)):
-            remove_quietly(stale)  # a write that a kill cut short
+            if stale.is_dir() and not stale.is_symlink():  # a worker's scratch folder, or Dask's
+                shutil.rmtree(stale, ignore_errors=True)
+            else:
+                remove_quietly(stale)  # a write that a kill cut short
         if spec_text is not None and not (out / SPEC_COPY).exists():
             write_text(out / SPEC_COPY, spec_text)
         manifest = {"fingerprint": spec.fingerprint, "spec": spec.to_dict(), "description": describe(spec),
                     "sessions": manifest.get("sessions", [])}
         write_json(out / MANIFEST_FILE, manifest, sort_keys=True)
 
-        tasks = plan_tasks(spec, keep_logs=keep_logs)
+        tasks = [dataclasses.replace(t, scratch_dir=str((out / LOGS_DIR).resolve())) for t in plan_tasks(spec, keep_logs=keep_logs)]
         todo = [t for t in tasks if t.part_name not in existing]
         runs_per_task = {t.key: len(t.samples) for t in tasks}
         done_runs = spec.runs - sum(runs_per_task[t.key] for t in todo)
@@ -401,8 +419,7 @@ def run_campaign(spec: CampaignSpec, out_dir: str | Path, executor: Executor, *,
                 if progress is not None:
                     progress(done_runs, spec.runs, result)
         except Exception as exc:  # a task raised, or the engine lost it: the others are written
-            why = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}".rstrip(": ")
-            lost = [(t.key, why) for t in todo if t.key not in finished]
+            lost = [(t.key, _why_lost(exc)) for t in todo if t.key not in finished]
         wall = time.perf_counter() - clock
 
         results_path = None

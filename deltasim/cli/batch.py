@@ -98,22 +98,25 @@ def _run(args: argparse.Namespace, configs, executor) -> ExitCode:
 
     started = time.perf_counter()
     where = f" of the Dask cluster at {args.scheduler}" if getattr(args, "scheduler", None) else ""
-    print(f"deltasim batch: {len(configs)} runs on {getattr(executor, 'workers', 1)} worker process(es){where} -> {args.out}",
-          file=sys.stderr, flush=True)
+    def say(text: str) -> None:  # the batch's account of itself, which --quiet leaves out (errors are always shown)
+        if not args.quiet:
+            print(text, file=sys.stderr, flush=True)
+
+    say(f"deltasim batch: {len(configs)} runs on {getattr(executor, 'workers', 1)} worker process(es){where} -> {args.out}")
     result = run_batch(configs, args.out, executor=executor,
                        progress=None if args.quiet else progress_printer(started=started),
                        settings={"trajectories": sorted({c.trajectory.name for c in configs}),
                                  "controllers": list(dict.fromkeys(c.controller_spec.label for c in configs)),
                                  "conditions": list(dict.fromkeys(c.scenario.condition for c in configs))})
-    print(f"runs finished in {result.wall_time_s:.1f} s wall "
-          f"({sum(o.wall_time_s for o in result.outcomes):.1f} s of run time); results: {result.results_path}", file=sys.stderr)
+    say(f"runs finished in {result.wall_time_s:.1f} s wall "
+        f"({sum(o.wall_time_s for o in result.outcomes):.1f} s of run time); results: {result.results_path}")
     if not args.no_report:
         from deltasim.report import write_report
 
-        print(f"writing the report{'' if args.no_figures else ' and its figures'} into {args.out} ...", file=sys.stderr, flush=True)
+        say(f"writing the report{'' if args.no_figures else ' and its figures'} into {args.out} ...")
         report = write_report(args.out, executor=executor, figures=not args.no_figures)
-        print(f"report: {report}", file=sys.stderr)
-    print(f"total: {time.perf_counter() - started:.1f} s wall", file=sys.stderr)
+        say(f"report: {report}")
+    say(f"total: {time.perf_counter() - started:.1f} s wall")
     if result.failed:
         print(f"deltasim: {len(result.failed)} of {len(result.outcomes)} runs did not complete: "
               + "; ".join(f"{o.run_name} {o.status.value}" for o in result.failed), file=sys.stderr)

@@ -38,6 +38,11 @@ def add_parser(sub) -> None:
     p.set_defaults(handler=handle)
 
 
+DASK_SCRATCH = ".dask-scratch"
+"""The local Dask workers' scratch folder inside the campaign's folder (Dask removes what it puts
+there; a killed cluster's leftovers are purged by the next one)."""
+
+
 def handle(args: argparse.Namespace) -> ExitCode:
     """Check the spec, then run the campaign and its report (or only the report)."""
     from deltasim.errors import ConfigError
@@ -55,6 +60,10 @@ def handle(args: argparse.Namespace) -> ExitCode:
     from deltasim.campaign.spec import load_spec
     from deltasim.cli.common import output_folder
 
+    if args.workers is not None:
+        from deltasim.executors import check_local_workers
+
+        check_local_workers(args.workers, "--workers")
     spec = load_spec(args.spec, args.robot)  # every check of the spec, before anything starts
     for module in ("pyarrow.parquet", "distributed", "tqdm"):
         require(module)
@@ -71,16 +80,21 @@ def _run(args: argparse.Namespace, spec) -> ExitCode:
     from deltasim.campaign.run import run_campaign
     from deltasim.executors import DaskExecutor
 
+    def say(text: str) -> None:  # the campaign's account of itself, which --quiet leaves out (problems are always shown)
+        if not args.quiet:
+            print(text, file=sys.stderr, flush=True)
+
     started = time.perf_counter()
     where = f"the Dask cluster at {args.scheduler}" if args.scheduler else "a local Dask cluster"
-    print(f"deltasim campaign {spec.name}: {spec.samples} samples x {len(spec.trajectories)} trajectories x "
-          f"{len(spec.controllers)} controllers = {spec.runs} runs in tasks of {spec.chunk_size} samples, on {where} -> {args.out}",
-          file=sys.stderr, flush=True)
-    with closing(DaskExecutor(scheduler=args.scheduler, workers=args.workers, dashboard_address=args.dashboard)) as executor:
+    say(f"deltasim campaign {spec.name}: {spec.samples} samples x {len(spec.trajectories)} trajectories x "
+        f"{len(spec.controllers)} controllers = {spec.runs} runs in tasks of {spec.chunk_size} samples, on {where} -> {args.out}")
+    # The local workers' scratch space inside the campaign's folder, not the system temp folder.
+    scratch = None if args.scheduler else args.out / DASK_SCRATCH
+    with closing(DaskExecutor(scheduler=args.scheduler, workers=args.workers, dashboard_address=args.dashboard,
+                              local_directory=scratch)) as executor:
         workers = executor.workers
         link = executor.dashboard_link
-        print(f"Dask scheduler {executor.scheduler_address}, {workers} worker(s)"
-              + (f"; dashboard {link}" if link else ""), file=sys.stderr, flush=True)
+        say(f"Dask scheduler {executor.scheduler_address}, {workers} worker(s)" + (f"; dashboard {link}" if link else ""))
         if workers == 0:
             print("deltasim: note: the scheduler has no workers yet; the tasks wait for them", file=sys.stderr)
         bar = _ProgressBar(enabled=not args.quiet)
@@ -91,8 +105,8 @@ def _run(args: argparse.Namespace, spec) -> ExitCode:
                                              "workers": workers, "command": " ".join(sys.argv[1:])})
         finally:
             bar.close()
-    print(f"{outcome.tasks_run} task(s) run in {outcome.wall_time_s:.1f} s wall ({outcome.tasks_done_before} already done); "
-          f"runs: " + ", ".join(f"{n} {s}" for s, n in sorted(outcome.statuses.items())), file=sys.stderr)
+    say(f"{outcome.tasks_run} task(s) run in {outcome.wall_time_s:.1f} s wall ({outcome.tasks_done_before} already done); "
+        f"runs: " + ", ".join(f"{n} {s}" for s, n in sorted(outcome.statuses.items())))
     code = ExitCode.OK
     if outcome.lost:
         key, why = outcome.lost[0]
@@ -103,18 +117,23 @@ def _run(args: argparse.Namespace, spec) -> ExitCode:
         print(f"deltasim: {outcome.statuses['failed']} run(s) failed (could not run; see the reason column)", file=sys.stderr)
         code = ExitCode.RUN_FAILED
     if outcome.results_path is not None:
-        print(f"results: {outcome.results_path}", file=sys.stderr)
-    _report(args.out, figures=not args.no_figures)
-    print(f"total: {time.perf_counter() - started:.1f} s wall", file=sys.stderr)
+        say(f"results: {outcome.results_path}")
+    if outcome.statuses:  # some rows: a report of what there is
+        _report(args.out, figures=not args.no_figures, quiet=args.quiet)
+    elif code == ExitCode.OK:
+        say("no run finished: no report")
+    say(f"total: {time.perf_counter() - started:.1f} s wall")
     return code
 
 
-def _report(out: Path, figures: bool) -> ExitCode:
+def _report(out: Path, figures: bool, quiet: bool = False) -> ExitCode:
     from deltasim.campaign import require
     from deltasim.campaign.report import write_report
 
     require("pyarrow.parquet")
-    print(f"report: {write_report(out, figures=figures)}", file=sys.stderr)
+    report = write_report(out, figures=figures)
+    if not quiet:
+        print(f"report: {report}", file=sys.stderr)
     return ExitCode.OK
 
 

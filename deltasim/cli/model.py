@@ -41,16 +41,17 @@ def handle(args: argparse.Namespace) -> ExitCode:
 
 def _build(geometry: Path | None, out: Path | None, replace: bool) -> ExitCode:
     import json
-    import tempfile
 
+    from deltasim.outputs import check_folder_destination
     from deltasim.plant import route_mujoco_warnings_to_logging
     from deltasim.robot import IDENTITY_FILE, authors_description, build_robot_files, load_description, write_robot_folder
 
     route_mujoco_warnings_to_logging()
+    if out is not None:
+        check_folder_destination(out)  # before the build: never the shipped robot, never a file
     description = authors_description() if geometry is None else load_description(geometry)
     if out is None:
-        with tempfile.TemporaryDirectory(prefix="deltasim-model-") as scratch:
-            identity = json.loads(build_robot_files(description, scratch)[IDENTITY_FILE])
+        identity = json.loads(build_robot_files(description)[IDENTITY_FILE])  # compiled in memory: nothing written
         print(f"robot {description.name!r} ({identity['hash']}): valid; nothing written (add --out DIR to write its folder)")
     else:
         written = write_robot_folder(description, out, replace=replace)

@@ -106,6 +106,10 @@ def load_controller(spec: ControllerSpec, dt_s: float, args: dict[str, Any]) -> 
             module = importlib.import_module(source)
         except ImportError as exc:
             raise ConfigError(f"controller {spec.text!r}: cannot import module {source!r}: {exc}") from None
+        except KeyboardInterrupt:
+            raise
+        except BaseException as exc:  # the user's code, at import: sys.exit() or anything else it raises
+            raise ConfigError(f"controller {spec.text!r}: importing module {source!r} {_what_it_did(exc)}") from None
         metadata["module"] = source
     factory = getattr(module, name, None)
     if factory is None or not callable(factory):
@@ -114,8 +118,10 @@ def load_controller(spec: ControllerSpec, dt_s: float, args: dict[str, Any]) -> 
         controller = factory(dt_s=dt_s, **args)
     except TypeError as exc:
         raise ConfigError(f"controller {spec.text!r}: {name}(dt_s=..., **ctrl-args) failed: {exc}") from None
-    except Exception as exc:  # the user's code: any failure to build is bad input
-        raise ConfigError(f"controller {spec.text!r}: building it raised {type(exc).__name__}: {exc}") from None
+    except KeyboardInterrupt:
+        raise
+    except BaseException as exc:  # the user's code: any failure to build (sys.exit included) is bad input
+        raise ConfigError(f"controller {spec.text!r}: building it {_what_it_did(exc)}") from None
     missing = [m for m in ("reset", "torque") if not callable(getattr(controller, m, None))]
     if missing:
         raise ConfigError(f"controller {spec.text!r}: {name}(...) returned a {type(controller).__name__} without "
@@ -141,9 +147,20 @@ def _module_from_file(path: Path, spec_text: str):
     sys.path.insert(0, folder)  # so the file can import the modules beside it
     try:
         loader_spec.loader.exec_module(module)
-    except Exception as exc:
+    except KeyboardInterrupt:
         del sys.modules[module_name]
-        raise ConfigError(f"controller {spec_text!r}: importing {path} raised {type(exc).__name__}: {exc}") from None
+        raise
+    except BaseException as exc:  # sys.exit() at import must not end deltasim with the plug-in's status
+        del sys.modules[module_name]
+        raise ConfigError(f"controller {spec_text!r}: importing {path} {_what_it_did(exc)}") from None
     finally:
         sys.path.remove(folder)
     return module, sha256
+
+
+def _what_it_did(exc: BaseException) -> str:
+    """``called sys.exit(3)`` or ``raised ValueError: ...``, one line."""
+    if isinstance(exc, SystemExit):
+        return f"called sys.exit({exc.code!r})"
+    text = str(exc).splitlines()[0] if str(exc) else ""
+    return f"raised {type(exc).__name__}: {text}".rstrip(": ")

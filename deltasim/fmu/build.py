@@ -34,7 +34,7 @@ from deltasim.fmu.manifest import MANIFEST_FILE, MODEL_FOLDER, FmuManifest, hash
 from deltasim.fmu.variables import MODEL_IDENTIFIER
 from deltasim.geometry import PAPER_GEOMETRY, DeltaGeometry
 from deltasim.names import VelocitySource
-from deltasim.outputs import publishing
+from deltasim.outputs import check_destination, publishing
 from deltasim.scenarios import Scenario
 
 __all__ = ["CONTROLLER_SIDE", "PLANT_EFFECTS", "ExportedFmu", "export_fmu", "plant_side", "stage_resources"]
@@ -179,27 +179,35 @@ def export_fmu(out: str | os.PathLike, scenario: Scenario = Scenario(), robot_di
         raise ConfigError(f"--out {out} is a folder; name the .fmu file to write")
     if not FmuBuilder.has_binary():
         raise ConfigError("pythonfmu has no prebuilt binary for this platform (it ships linux64 and win64)")
-    with tempfile.TemporaryDirectory(prefix="deltasim-fmu-") as scratch:
+    check_destination(out, what="--out")
+    with user_file(out.parent, "write the FMU into"):
+        out.parent.mkdir(parents=True, exist_ok=True)
+    # Staged beside the FMU (hidden), never in the system temp folder: nothing outside the folder
+    # the user named, and what a killed export leaves is next to its output.
+    with user_file(out.parent, "write the FMU into"), \
+            tempfile.TemporaryDirectory(prefix=f".{out.stem}.", suffix=".tmp-stage", dir=out.parent) as scratch:
         stage = Path(scratch) / "stage"
         stage.mkdir()
         manifest = stage_resources(stage, scenario, robot_dir, plant_effects_only)
         script = stage / f"{MODEL_IDENTIFIER}.py"
         script.write_text(SCRIPT.format(version=__version__), encoding="utf-8")
-        with user_file(out.parent, "write the FMU into"):
-            out.parent.mkdir(parents=True, exist_ok=True)
         with publishing(out, "write the FMU") as partial:
-            _build(FmuBuilder, script, partial, [stage / MODEL_FOLDER, stage / MANIFEST_FILE])
+            _build(FmuBuilder, script, partial, [stage / MODEL_FOLDER, stage / MANIFEST_FILE], Path(scratch))
     return ExportedFmu(out, manifest, out.stat().st_size)
 
 
-def _build(builder: Any, script: Path, dest: Path, project_files: list[Path]) -> None:
-    """pythonfmu's build, leaving the process as it found it (it edits sys.path and imports the script)."""
-    saved_path = list(sys.path)
+def _build(builder: Any, script: Path, dest: Path, project_files: list[Path], scratch: Path) -> None:
+    """pythonfmu's build, leaving the process as it found it (it edits sys.path and imports the script).
+
+    pythonfmu stages in ``tempfile``'s folder: pointed at `scratch` for the build."""
+    saved_path, saved_tempdir = list(sys.path), tempfile.tempdir
+    tempfile.tempdir = str(scratch)
     try:
         builder.build_FMU(script, dest=dest, project_files=project_files, needsExecutionTool=True,
                           canHandleVariableCommunicationStepSize=True, canGetAndSetFMUstate=True, canSerializeFMUstate=True,
                           canInterpolateInputs=False, canBeInstantiatedOnlyOncePerProcess=False)
     finally:
+        tempfile.tempdir = saved_tempdir
         sys.path[:] = saved_path
         sys.modules.pop(MODEL_IDENTIFIER, None)
 

@@ -73,12 +73,13 @@ def _identity(description: RobotDescription, links: dict[str, MassProperties], l
     return identity
 
 
-def build_robot_files(description: RobotDescription, scratch: str | os.PathLike) -> dict[str, bytes]:
+def build_robot_files(description: RobotDescription, scratch: str | os.PathLike | None = None) -> dict[str, bytes]:
     """Every file of the robot folder by relative path, deterministic for a description.
 
-    The model files are written into `scratch` first, compiled by MuJoCo and balanced statically
-    there (the README's holding torque is MuJoCo's, and a model that does not compile or close its
-    loops fails here rather than at run time).
+    The model files are compiled by MuJoCo and balanced statically (the README's holding torque is
+    MuJoCo's, and a model that does not compile or close its loops fails here rather than at run
+    time): from `scratch`, where they are written first, or from memory (`scratch` None: nothing
+    is written anywhere).
     """
     from deltasim import modelgen
     from deltasim.plant import DeltaPlant
@@ -94,11 +95,14 @@ def build_robot_files(description: RobotDescription, scratch: str | os.PathLike)
                                   tuple(modelgen.as_written(v) for v in p.inertia_kgm2))  # type: ignore[arg-type]
              for kind, p in modelgen.link_mass_properties(g, meshes).items()}
     lumped = lumped_parameters_from(g, links)
-    scratch = Path(scratch)
-    for name, content in files.items():
-        (scratch / name).parent.mkdir(parents=True, exist_ok=True)
-        (scratch / name).write_bytes(content)
-    plant = DeltaPlant(g, model_dir=scratch)
+    if scratch is None:
+        plant = DeltaPlant(g, model_files=files)
+    else:
+        folder = Path(scratch)
+        for name, content in files.items():
+            (folder / name).parent.mkdir(parents=True, exist_ok=True)
+            (folder / name).write_bytes(content)
+        plant = DeltaPlant(g, model_dir=folder)
     home = np.array(g.home_position_m)
     tau = plant.holding_torque_nm(home)
     closure = plant.loop_closure_error_m()
