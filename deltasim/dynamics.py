@@ -390,7 +390,43 @@ def parameters_from_dict(data: dict, where: str = "parameters", source: str | No
         raise ConfigError(f"{where}: every parameter must be a number") from None
     if not np.all(np.isfinite(values)):
         raise ConfigError(f"{where}: non-finite parameter value in {dict(zip(names, values.tolist()))}")
+    _check_physical_meaning(model, dict(zip(names, values.tolist())), where)
     return ParameterSet(model, tuple(names), values, source if source is not None else str(data.get("source", where)))
+
+
+MAX_INERTIA_KGM2 = 1000.0
+"""Largest inertia a parameter file may give one shoulder (the authors' θ1 is 0.18 kg·m²)."""
+MAX_MASS_KG = 10000.0
+"""Largest effective platform mass (the links are at most 1000 kg each, the payload 1000 kg)."""
+MAX_MOMENT_NM = 1e5
+"""Largest gravity moment (or θ term) in N·m (the authors' θ5 is 2.2 N·m)."""
+
+
+def _check_physical_meaning(model: str, values: dict[str, float], where: str) -> None:
+    """Refuse parameters no robot has: a negative or absurd inertia, mass or friction, with its unit and range."""
+    def refuse(name: str, value: float, unit: str, low: str, high: float, why: str) -> None:
+        raise ConfigError(f"{where}: {name} = {value:.4g} {unit} is outside [{low}, {high:g}] {unit}: {why}")
+
+    if model == DynamicModel.PHYSICAL:
+        inertia, mass = values["arm_inertia_kgm2"], values["platform_effective_mass_kg"]
+        if not 0.0 < inertia <= MAX_INERTIA_KGM2:
+            refuse("arm_inertia_kgm2", inertia, "kg·m²", "0 (excluded)", MAX_INERTIA_KGM2, "an inertia is positive")
+        if not 0.0 <= mass <= MAX_MASS_KG:
+            refuse("platform_effective_mass_kg", mass, "kg", "0", MAX_MASS_KG, "a mass is not negative")
+        if not abs(values["arm_gravity_moment_nm"]) <= MAX_MOMENT_NM:
+            refuse("arm_gravity_moment_nm", values["arm_gravity_moment_nm"], "N·m", f"-{MAX_MOMENT_NM:g}", MAX_MOMENT_NM,
+                   "no shoulder of a delta carries such a moment")
+        friction = values.get(FRICTION_PARAMETER_NAME)
+        if friction is not None and not 0.0 <= friction <= MAX_INERTIA_KGM2:
+            refuse(FRICTION_PARAMETER_NAME, friction, "N·m·s/rad", "0", MAX_INERTIA_KGM2, "friction dissipates energy")
+    else:
+        theta1 = values["theta1"]
+        if not -MAX_INERTIA_KGM2 <= theta1 < 0.0:  # eq. 24: M = θ1, negative in the lifting-torque convention
+            refuse("theta1", theta1, "kg·m²", f"-{MAX_INERTIA_KGM2:g}", 0.0,
+                   "θ1 is minus the inertia a shoulder sees (eq. 24, lifting-torque convention), so it is negative")
+        for name, value in values.items():
+            if not abs(value) <= MAX_MOMENT_NM:
+                refuse(name, value, "(SI)", f"-{MAX_MOMENT_NM:g}", MAX_MOMENT_NM, "no term of eq. 20 is that large for a delta")
 
 
 # -- the physical constants behind the paper's θ ------------------------------------------------

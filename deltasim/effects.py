@@ -66,18 +66,48 @@ __all__ = [
 
 
 def _number(effect: str, name: str, value: Any, *, minimum: float | None = None, positive: bool = False,
-            allow_inf: bool = False) -> float:
-    """`value` as a float, or a ConfigError naming ``effect.name`` and what is wrong with it."""
+            allow_inf: bool = False, maximum: float | None = None, unit: str = "", why: str = "") -> float:
+    """`value` as a float, or a ConfigError naming ``effect.name``, what is wrong with it, its unit
+    and its range (`maximum`: the largest physically meaningful magnitude; `why` says why)."""
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ConfigError(f"{effect}.{name} must be a number, got {value!r}")
-    value = float(value)
+    try:
+        value = float(value)
+    except OverflowError:  # an integer beyond any float
+        raise ConfigError(f"{effect}.{name} = {str(value)[:20]}... is not a number deltasim can use") from None
+    u = f" {unit}" if unit else ""
     if math.isnan(value) or (math.isinf(value) and not allow_inf):
         raise ConfigError(f"{effect}.{name} must be a finite number, got {value!r}")
     if positive and not value > 0:
-        raise ConfigError(f"{effect}.{name} must be > 0, got {value!r}")
+        raise ConfigError(f"{effect}.{name} must be > 0{u}, got {value!r}")
     if minimum is not None and value < minimum:
-        raise ConfigError(f"{effect}.{name} must be >= {minimum:g}, got {value!r}")
+        raise ConfigError(f"{effect}.{name} must be >= {minimum:g}{u}, got {value!r}")
+    if maximum is not None and abs(value) > maximum and not (allow_inf and math.isinf(value)):
+        low = f"{minimum:g}" if minimum is not None else ("0" if positive else f"-{maximum:g}")
+        raise ConfigError(f"{effect}.{name} = {value:g}{u} is outside [{low}, {maximum:g}]{u}" + (f": {why}" if why else ""))
     return value
+
+
+MAX_PAYLOAD_KG = 1000.0
+"""Largest payload: ten times the heaviest a delta robot carries (its links are at most 1000 kg too)."""
+MAX_DISTURBANCE_NM = 1e9
+"""Largest disturbance amplitude: MuJoCo refuses (zeroes) any control above 1e10, and anything near
+it only shows that the loop cannot hold the robot (eq. 47's own A is 1.5e7 with an e^(-2t) envelope)."""
+MAX_EFFECT_TIME_S = 3600.0
+"""Disturbance onsets and durations: at most the longest run deltasim simulates."""
+MAX_NOISE_DEG = 90.0
+"""Position noise beyond ±90° is not a measurement of a shoulder (its stops span 145°)."""
+MAX_NOISE_DEG_S = 10000.0
+"""Velocity noise: 10000 °/s is thirty times the fastest shoulder of the paper's trajectories."""
+MIN_NOISE_RATE_HZ = 0.01
+"""At least one noise draw per 100 s; slower is a constant offset, better stated as such."""
+MAX_COUNTS_PER_REV = 2**32
+"""The finest encoder: 32 bits a turn (the best absolute encoders have 26-29)."""
+MAX_DELAY_STEPS = 1_000_000
+MAX_FRICTION = 1000.0
+"""Shoulder friction in N·m·s/rad or N·m: beyond it the arm cannot move under any drive here."""
+MAX_SCALE = 100.0
+"""Model-mismatch factors: a model a hundred times off is not a model of this robot."""
 
 
 class Effect:
@@ -114,11 +144,13 @@ class Payload(Effect):
     """Offset of the payload's centre of mass from its nominal place on the platform axis (Σ axes, mm)."""
 
     def __post_init__(self) -> None:
-        self._set("mass_kg", _number(self.kind, "mass_kg", self.mass_kg, minimum=0.0))
+        self._set("mass_kg", _number(self.kind, "mass_kg", self.mass_kg, minimum=0.0, maximum=MAX_PAYLOAD_KG, unit="kg",
+                                     why="ten times the heaviest payload a delta robot carries"))
         offset = self.com_offset_mm
         if not isinstance(offset, tuple | list) or len(offset) != 3:
             raise ConfigError(f"payload.com_offset_mm must be three numbers (x, y, z in mm), got {offset!r}")
-        self._set("com_offset_mm", tuple(_number(self.kind, "com_offset_mm", v) for v in offset))
+        self._set("com_offset_mm", tuple(_number(self.kind, "com_offset_mm", v, maximum=1000.0, unit="mm",
+                                                 why="a payload's centre of mass within a metre of its mount") for v in offset))
 
 
 class DisturbanceForm:
@@ -153,10 +185,13 @@ class TorqueDisturbance(Effect):
     def __post_init__(self) -> None:
         if self.form not in DisturbanceForm.ALL:
             raise ConfigError(f"disturbance.form must be one of {', '.join(DisturbanceForm.ALL)}, got {self.form!r}")
-        self._set("amplitude_nm", _number(self.kind, "amplitude_nm", self.amplitude_nm))
-        for name in ("start_s", "duration_s", "decay_1_s"):
-            self._set(name, _number(self.kind, name, getattr(self, name), minimum=0.0))
-        self._set("frequency_rad_s", _number(self.kind, "frequency_rad_s", self.frequency_rad_s))
+        self._set("amplitude_nm", _number(self.kind, "amplitude_nm", self.amplitude_nm, maximum=MAX_DISTURBANCE_NM, unit="N·m",
+                                          why="MuJoCo zeroes controls above 1e10 N·m"))
+        for name in ("start_s", "duration_s"):
+            self._set(name, _number(self.kind, name, getattr(self, name), minimum=0.0, maximum=MAX_EFFECT_TIME_S, unit="s",
+                                    why="the longest run deltasim simulates"))
+        self._set("decay_1_s", _number(self.kind, "decay_1_s", self.decay_1_s, minimum=0.0, maximum=1e4, unit="1/s"))
+        self._set("frequency_rad_s", _number(self.kind, "frequency_rad_s", self.frequency_rad_s, maximum=1e6, unit="rad/s"))
 
     def torque_nm(self, t_s: np.ndarray) -> np.ndarray:
         """The torque added to each joint at the times `t_s` (N·m), shape (N, 3)."""
@@ -186,8 +221,8 @@ class JointFriction(Effect):
     coulomb_nm: float = 0.1
 
     def __post_init__(self) -> None:
-        self._set("viscous_nms", _number(self.kind, "viscous_nms", self.viscous_nms, minimum=0.0))
-        self._set("coulomb_nm", _number(self.kind, "coulomb_nm", self.coulomb_nm, minimum=0.0))
+        self._set("viscous_nms", _number(self.kind, "viscous_nms", self.viscous_nms, minimum=0.0, maximum=MAX_FRICTION, unit="N·m·s/rad"))
+        self._set("coulomb_nm", _number(self.kind, "coulomb_nm", self.coulomb_nm, minimum=0.0, maximum=MAX_FRICTION, unit="N·m"))
 
 
 class NoiseDistribution:
@@ -215,11 +250,17 @@ class SensorNoise(Effect):
     rate_hz: float = 1000.0
 
     def __post_init__(self) -> None:
-        self._set("position_deg", _number(self.kind, "position_deg", self.position_deg, minimum=0.0))
-        self._set("velocity_deg_s", _number(self.kind, "velocity_deg_s", self.velocity_deg_s, minimum=0.0))
+        self._set("position_deg", _number(self.kind, "position_deg", self.position_deg, minimum=0.0, maximum=MAX_NOISE_DEG, unit="deg",
+                                          why="noise beyond ±90° is not a measurement of a shoulder angle"))
+        self._set("velocity_deg_s", _number(self.kind, "velocity_deg_s", self.velocity_deg_s, minimum=0.0, maximum=MAX_NOISE_DEG_S,
+                                            unit="deg/s"))
         if self.distribution not in NoiseDistribution.ALL:
             raise ConfigError(f"noise.distribution must be one of {', '.join(NoiseDistribution.ALL)}, got {self.distribution!r}")
-        self._set("rate_hz", _number(self.kind, "rate_hz", self.rate_hz, positive=True))
+        self._set("rate_hz", _number(self.kind, "rate_hz", self.rate_hz, positive=True, unit="Hz"))
+        if self.rate_hz < MIN_NOISE_RATE_HZ:
+            raise ConfigError(f"noise.rate_hz = {self.rate_hz:g} Hz is below {MIN_NOISE_RATE_HZ:g} Hz (one draw per "
+                              f"{1 / MIN_NOISE_RATE_HZ:g} s); a slower noise is a constant offset: the rate lies in "
+                              f"[{MIN_NOISE_RATE_HZ:g}, the control rate] Hz")
 
     def draws_rad(self, n_steps: int, dt_s: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
         """(position noise (rad), velocity noise (rad/s)), each (n_steps, 3), held between draws."""
@@ -252,8 +293,11 @@ class Quantisation(Effect):
 
     def __post_init__(self) -> None:
         counts = self.counts_per_rev
-        if isinstance(counts, bool) or not isinstance(counts, int | float) or counts != int(counts) or counts < 1:
-            raise ConfigError(f"quantisation.counts_per_rev must be a whole number >= 1, got {counts!r}")
+        if (isinstance(counts, bool) or not isinstance(counts, int | float) or not math.isfinite(counts)
+                or counts != int(counts) or not 1 <= counts <= MAX_COUNTS_PER_REV):
+            shown = repr(counts) if len(repr(counts)) <= 24 else f"{repr(counts)[:20]}..."
+            raise ConfigError(f"quantisation.counts_per_rev must be a whole number of counts per turn in [1, {MAX_COUNTS_PER_REV}] "
+                              f"(2^32: finer than any encoder), got {shown}")
         self._set("counts_per_rev", int(counts))
 
     @property
@@ -272,8 +316,9 @@ class Delay(Effect):
 
     def __post_init__(self) -> None:
         steps = self.steps
-        if isinstance(steps, bool) or not isinstance(steps, int | float) or steps != int(steps) or steps < 0:
-            raise ConfigError(f"delay.steps must be a whole number >= 0, got {steps!r}")
+        if (isinstance(steps, bool) or not isinstance(steps, int | float) or not math.isfinite(steps) or steps != int(steps)
+                or not 0 <= steps <= MAX_DELAY_STEPS):
+            raise ConfigError(f"delay.steps must be a whole number of control steps in [0, {MAX_DELAY_STEPS}], got {steps!r}")
         self._set("steps", int(steps))
 
 
@@ -310,8 +355,8 @@ class ModelMismatch(Effect):
     gravity_scale: float = 1.0
 
     def __post_init__(self) -> None:
-        self._set("inertia_scale", _number(self.kind, "inertia_scale", self.inertia_scale, minimum=0.0))
-        self._set("gravity_scale", _number(self.kind, "gravity_scale", self.gravity_scale, minimum=0.0))
+        self._set("inertia_scale", _number(self.kind, "inertia_scale", self.inertia_scale, minimum=0.0, maximum=MAX_SCALE))
+        self._set("gravity_scale", _number(self.kind, "gravity_scale", self.gravity_scale, minimum=0.0, maximum=MAX_SCALE))
 
 
 EFFECTS: dict[str, type[Effect]] = {

@@ -51,6 +51,7 @@ from deltasim.errors import ConfigError, ExcitationError, user_file
 from deltasim.geometry import PAPER_GEOMETRY, DeltaGeometry
 from deltasim.kinematics import DeltaKinematics, home_position_m
 from deltasim.names import Controller, DynamicModel
+from deltasim.outputs import write_json
 from deltasim.trajectory import TrajectorySpec, joint_reference, named_trajectory, sample
 
 __all__ = [
@@ -349,11 +350,8 @@ def design_excitation(
 
 def write_trajectory(spec: TrajectorySpec, path: str | Path) -> Path:
     """The trajectory file (`TrajectorySpec.to_dict`, what ``deltasim run --traj FILE`` reads)."""
-    import json
-
     path = Path(path)
     with user_file(path, "write the trajectory file"):
         if path.parent and not path.parent.exists():
             path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(spec.to_dict(), indent=2) + "\n")
-    return path
+    return write_json(path, spec.to_dict(), "write the trajectory file")  # whole, and never over a run's file

@@ -174,6 +174,21 @@ def route_mujoco_warnings_to_logging() -> None:
     mujoco.set_mju_user_warning(lambda message: logger.debug("MuJoCo: %s", message))
 
 
+SIMULATION_WARNINGS = {
+    "mjWARN_BADCTRL": "MuJoCo refused a motor command (not finite, or beyond its limit of 1e10) and set every control to zero",
+    "mjWARN_BADQACC": "MuJoCo reset the simulation after a bad acceleration",
+    "mjWARN_BADQPOS": "MuJoCo reset the simulation after a bad position",
+    "mjWARN_BADQVEL": "MuJoCo reset the simulation after a bad velocity",
+    "mjWARN_CNSTRFULL": "MuJoCo ran out of memory for constraints and dropped some",
+    "mjWARN_CONTACTFULL": "MuJoCo ran out of memory for contacts and dropped some",
+    "mjWARN_INERTIA": "MuJoCo found a body with an invalid inertia",
+}
+"""MuJoCo's warnings, each a change it made to the simulation by itself (zeroed controls, a reset,
+dropped constraints): none may pass silently (`DeltaPlant.stopping_warning`)."""
+_SIMULATION_WARNING_INDEXES = tuple((int(getattr(mujoco.mjtWarning, name)), (name.removeprefix("mjWARN_"), what))
+                                    for name, what in SIMULATION_WARNINGS.items())
+
+
 class DeltaPlant:
     """The simulated robot. Units: SI, paper conventions (see module docstring).
 
@@ -351,6 +366,16 @@ class DeltaPlant:
     def physics_was_reset(self) -> bool:
         """True once MuJoCo has reset the simulation after a bad acceleration (an instability)."""
         return self.data.warning[self._bad_qacc].number > 0
+
+    def stopping_warning(self) -> str | None:
+        """What MuJoCo did to the simulation of its own accord, if anything, as one line: a warning
+        of `SIMULATION_WARNINGS` raised since the last reset (the first in that order), else None.
+        The closed loop stops there: the physics after it is not the run's any more."""
+        counts = self.data.warning
+        for index, (name, what) in _SIMULATION_WARNING_INDEXES:
+            if counts[index].number > 0:
+                return f"{what} (MuJoCo warning {name}, {counts[index].number} time(s))"
+        return None
 
     def bad_acceleration_resets(self) -> int:
         """How many times MuJoCo has reset the simulation after a bad acceleration."""

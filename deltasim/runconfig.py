@@ -131,6 +131,15 @@ class RunConfig:
     """The robot folder (`deltasim.robot`) the run is on; None for the authors' delta. `geometry`
     must be its geometry: build both with `RunConfig.on_robot`."""
 
+    def __post_init__(self) -> None:
+        disturbance = self.scenario.disturbance
+        end_s = self.trajectory.duration_s
+        if disturbance is not None and disturbance.start_s >= end_s:
+            # A run named `_disturbance` that never felt one would be a lie in the results.
+            raise ConfigError(f"scenario {self.scenario.condition}: the disturbance starts at {disturbance.start_s:g} s but trajectory "
+                              f"{self.trajectory.name!r} ends at {end_s:.3g} s, so the run would have none; set --disturbance-start "
+                              f"(disturbance.start_s) below {end_s:.3g} s, or leave the disturbance out")
+
     @classmethod
     def on_robot(cls, robot: RobotFolder | str | Path | None, **fields: Any) -> RunConfig:
         """A run on a robot folder (None: the authors' delta), its geometry taken from the folder."""

@@ -288,7 +288,7 @@ def _reject_constant(name: str) -> float:
 
 def resolve_scenario(condition: str | None = None, scenario_file: str | Path | None = None) -> Scenario:
     """The scenario a user named: presets joined by ``+``, a scenario file, or both combined."""
-    scenario = compose(condition) if condition else Scenario()
+    scenario = compose(condition) if condition is not None else Scenario()  # '' is a mistake, not "nominal"
     if scenario_file is not None:
         from_file = load_scenario(scenario_file)
         scenario = from_file if not condition or condition == Condition.NOMINAL else scenario.combined(from_file)

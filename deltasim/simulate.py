@@ -259,12 +259,13 @@ class _Recorder:
         """
         r, v = self.record, self._violation[k]
         torque, alpha = r.torque_nm[k], r.alpha_rad[k]
+        warning = self.plant.stopping_warning()
         if (torque @ torque <= _SCREEN_TORQUE_NM2 and v @ v <= _SCREEN_CLOSURE_M2 and math.isfinite(alpha @ alpha)
-                and not self.plant.physics_was_reset()):
+                and warning is None):
             return False
         row = slice(k, k + 1)
         return first_failure(r.time_s[row], r.alpha_rad[row], r.torque_nm[row], loop_closure_from_violation(self._violation[row]) * 1e3,
-                              self.plant.physics_was_reset()) is not None
+                             self.plant.physics_was_reset(), warning) is not None
 
     def _note_stops(self, k: int) -> None:
         """A joint at its stop: the first time, remember when and log an event."""
@@ -293,7 +294,7 @@ class _Recorder:
         r.loop_closure_error_mm[sl] = loop_closure_from_violation(self._violation[sl]) * 1e3
         r.loop_force_n[sl] = loop_force_from_efc(self._force[sl])
         failure = first_failure(r.time_s[sl], r.alpha_rad[sl], r.torque_nm[sl], r.loop_closure_error_mm[sl],
-                                 self.plant.physics_was_reset())
+                                self.plant.physics_was_reset(), self.plant.stopping_warning())
         last = stop if failure is None else start + failure[0]
         if self.log is not None and last > start:
             self.log.write_block(start, last)
@@ -552,8 +553,12 @@ def simulate_into(files: RunFiles, config: RunConfig, settings: Mapping[str, Any
     return result
 
 
-def first_failure(t_s, alpha, torque, closure_mm, physics_reset: bool):
-    """(index, message) of the first sample outside the envelope in a block, or None."""
+def first_failure(t_s, alpha, torque, closure_mm, physics_reset: bool, mujoco_warning: str | None = None):
+    """(index, message) of the first sample outside the envelope in a block, or None.
+
+    `mujoco_warning` is what MuJoCo did to the simulation by itself during the block
+    (`DeltaPlant.stopping_warning`): the run stops at the block's start if nothing else went
+    wrong first."""
     bad_state = ~np.all(np.isfinite(alpha), axis=1)
     peak = np.max(np.abs(torque), axis=1)
     bad_torque = ~(peak <= TORQUE_LIMIT_NM)
@@ -568,7 +573,9 @@ def first_failure(t_s, alpha, torque, closure_mm, physics_reset: bool):
     if bad_closure.any():
         i = int(np.argmax(bad_closure))
         candidates.append((i, f"physics diverged at t = {t_s[i]:.3f} s: loop-closure error {closure_mm[i]:.3g} mm exceeds {LOOP_CLOSURE_LIMIT_M * 1e3:g} mm"))
-    if physics_reset and not candidates:
+    if mujoco_warning is not None and not candidates:
+        candidates.append((0, f"{mujoco_warning} between t = {t_s[0]:.3f} and {t_s[-1]:.3f} s"))
+    elif physics_reset and not candidates:
         candidates.append((0, f"MuJoCo reset the simulation (bad acceleration) near t = {t_s[0]:.3f} s"))
     return min(candidates) if candidates else None
 

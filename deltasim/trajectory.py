@@ -58,6 +58,11 @@ DEFAULT_START_TIME_S = 0.005
 platform at rest; starting the first segment there makes our planner equal their file sample for
 sample while our clock (and the simulation) starts at t = 0 with the platform at rest."""
 
+MAX_SPEED_M_S = 10.0
+"""Fastest cruise speed (10 m/s: the fastest industrial deltas; the authors' trajectories run at
+0.1-0.5 m/s). A faster one is a wrong unit: the planner would slow every segment to L/T_b anyway."""
+MIN_BLEND_S = 0.001
+"""Shortest blend: one control step (a shorter one is an acceleration the 1 kHz loop cannot follow)."""
 MIN_SEGMENT_LENGTH_M = 1e-6
 """Consecutive waypoints closer than this are a zero-length segment (an error)."""
 MAX_DURATION_S = 3600.0
@@ -125,6 +130,12 @@ class TrajectorySpec:
             value = getattr(self, key)
             if not (_is_number(value) and value > 0):
                 raise TrajectoryError(f"{where}: {key} must be a positive number, got {value!r}")
+        if not self.speed_m_s <= MAX_SPEED_M_S:
+            raise TrajectoryError(f"{where}: speed {self.speed_m_s * 1e3:g} mm/s is outside (0, {MAX_SPEED_M_S * 1e3:g}] mm/s "
+                                  "(10 m/s, the fastest industrial deltas): is the unit right?")
+        if not MIN_BLEND_S <= self.blend_s <= MAX_DURATION_S:
+            raise TrajectoryError(f"{where}: blend_s {self.blend_s:g} s is outside [{MIN_BLEND_S:g}, {MAX_DURATION_S:g}] s "
+                                  "(at least one control step)")
         if not (_is_number(self.start_time_s) and self.start_time_s >= 0):
             raise TrajectoryError(f"{where}: start_time_s must be a number >= 0, got {self.start_time_s!r}")
         n_via = w.shape[0] - 2

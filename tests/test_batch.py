@@ -25,8 +25,8 @@ from deltasim.trajectory import TrajectorySpec
 # 1.2 s of motion (~1.4 s with the holds): two short segments
 SHORT = TrajectorySpec(name="short", waypoints_m=((0, 0, 0.36), (0, 0, 0.40), (0.03, 0, 0.40)))
 SIGNALS_PER_RUN = sum(len(s) for s in INDEXES.values())  # 13
-# a 1e12 N m disturbance at 0.5 s throws the robot apart (see test_simulate)
-BOOM = compose("disturbance").with_parameters(disturbance={"start_s": 0.5, "amplitude_nm": 1e12})
+# a 1e9 N m disturbance at 0.5 s throws the robot apart (see test_simulate)
+BOOM = compose("disturbance").with_parameters(disturbance={"start_s": 0.5, "amplitude_nm": 1e9})
 
 
 def _configs(seed=0):
@@ -153,7 +153,7 @@ def test_cli_batch_exit_status_and_files(tmp_path, capsys):
 
     out = tmp_path / "boom"
     code = main(["batch", "--traj", str(trajectory), "--condition", "nominal", "disturbance", "--ctrl", "iopid", "--jobs", "1",
-                 "--out", str(out), "--no-figures", "--disturbance-start", "0.5", "--disturbance-amplitude", "1e12"])
+                 "--out", str(out), "--no-figures", "--disturbance-start", "0.5", "--disturbance-amplitude", "1e9"])
     assert code == ExitCode.RUN_FAILED == 3
     err = capsys.readouterr().err
     assert "short_iopid_disturbance diverged" in err

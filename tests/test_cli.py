@@ -80,7 +80,7 @@ def test_diverging_run_exits_non_zero_and_keeps_its_log(tmp_path, short_file, ca
     from deltasim.logs import read_run
 
     code = main(["run", "--traj", str(short_file), "--ctrl", "iopid", "--condition", "disturbance", "--disturbance-start", "0.5",
-                 "--disturbance-amplitude", "1e12", "--out", str(tmp_path), "--quiet"])
+                 "--disturbance-amplitude", "1e9", "--out", str(tmp_path), "--quiet"])
     assert code == EXIT_DIVERGED
     err = _one_line_error(capsys)
     assert "diverged" in err and "short_iopid_disturbance.partial.mcap" in err
@@ -131,15 +131,16 @@ def test_a_diverged_run_never_touches_an_earlier_complete_run(tmp_path, short_fi
 
 
 def test_a_run_with_other_settings_refuses_to_replace_a_complete_run(tmp_path, short_file, capsys):
-    argv = ["run", "--traj", str(short_file), "--ctrl", "iopid", "--condition", "disturbance", "--out", str(tmp_path), "--quiet"]
-    assert main(argv) == 0
+    argv = ["run", "--traj", str(short_file), "--ctrl", "iopid", "--condition", "disturbance", "--disturbance-amplitude", "1",
+            "--out", str(tmp_path), "--quiet"]
+    assert main(argv + ["--disturbance-start", "0.8"]) == 0
     before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
     assert main(argv + ["--disturbance-start", "0.5"]) == EXIT_INPUT
     err = _one_line_error(capsys)
-    assert "other settings" in err and "scenario.disturbance.start_s: 7.0 there, 0.5 now" in err
+    assert "other settings" in err and "scenario.disturbance.start_s: 0.8 there, 0.5 now" in err
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
     # settings the condition does not use do not count: --payload-kg does not change a disturbance run
-    assert main(argv + ["--payload-kg", "3"]) == 0
+    assert main(argv + ["--disturbance-start", "0.8", "--payload-kg", "3"]) == 0
 
 
 @pytest.mark.parametrize("argv, says", [

@@ -278,7 +278,7 @@ def test_run_killed_mid_way_keeps_all_but_the_last_quarter_second(tmp_path):
 
 def test_diverged_run_log_says_incomplete_and_why(tmp_path):
     path = tmp_path / "boom.mcap"
-    scenario = compose("disturbance").with_parameters(disturbance={"start_s": 0.5, "amplitude_nm": 1e12})
+    scenario = compose("disturbance").with_parameters(disturbance={"start_s": 0.5, "amplitude_nm": 1e9})
     with pytest.raises(DivergenceError) as info:
         simulate(RunConfig(SHORT, "iopid", scenario=scenario), log_path=path)
     assert not path.exists()

@@ -610,7 +610,7 @@ def test_a_log_of_a_run_with_an_absurd_disturbance_is_refused_and_nothing_writte
 
     trajectory = tmp_path / "short.json"
     trajectory.write_text(json.dumps({"name": "short", "waypoints_mm": [[0, 0, 360], [0, 0, 420], [60, 0, 420], [0, 60, 400]]}))
-    assert main(["run", "--traj", str(trajectory), "--condition", "disturbance", "--disturbance-amplitude", "1e300",
+    assert main(["run", "--traj", str(trajectory), "--condition", "disturbance", "--disturbance-amplitude", "1e9",
                  "--disturbance-start", "1.0", "--out", str(tmp_path), "--quiet"]) == 3
     log = tmp_path / "short_fopid_disturbance.partial.mcap"
     capsys.readouterr()

@@ -169,7 +169,7 @@ def test_a_complete_run_is_replaced_only_by_the_same_settings(tmp_path):
     settings = RunConfig(SHORT, scenario=compose("payload")).settings()
     check_replaceable(files, settings)  # nothing there yet
     files.log.write_bytes(b"")
-    write_json(files.metrics, {"complete": True, "settings": settings})
+    write_json(files.metrics, {"complete": True, "settings": settings}, run_file=True)
     check_replaceable(files, settings)
     check_replaceable(files, {**settings, "gains_source": "elsewhere/paper.json"})  # where the gains came from: not compared
     other = RunConfig(SHORT, scenario=compose("payload").with_parameters(payload={"mass_kg": 5.0})).settings()

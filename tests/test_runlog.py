@@ -24,7 +24,7 @@ pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="th
 
 SHORT = TrajectorySpec(name="short", waypoints_m=((0, 0, 0.36), (0, 0, 0.42), (0.06, 0, 0.42)))  # 1829 steps
 PLUGIN = str(Path(__file__).resolve().parent / "plugins" / "controllers.py")
-BOOM = compose("disturbance").with_parameters(disturbance={"start_s": 0.5, "amplitude_nm": 1e12})
+BOOM = compose("disturbance").with_parameters(disturbance={"start_s": 0.5, "amplitude_nm": 1e9})
 
 
 def _both(tmp_path, config):

@@ -112,9 +112,11 @@ def test_noise_rate_holds_each_draw():
 
 
 def test_noise_held_longer_than_the_run():
-    # a draw rate far below 1/duration holds the first draw for the whole run (no overflow)
-    noise = SensorNoise(rate_hz=1e-300).draws_rad(500, DT, seed=1)[0]
+    # the slowest rate allowed (one draw per 100 s) holds the first draw for the whole run
+    noise = SensorNoise(rate_hz=0.01).draws_rad(500, DT, seed=1)[0]
     assert noise.shape == (500, 3) and np.all(noise == noise[0])
+    with pytest.raises(ConfigError, match=r"noise.rate_hz = 1e-300 Hz is below 0.01 Hz"):
+        SensorNoise(rate_hz=1e-300)
 
 
 @pytest.mark.parametrize("condition", [c for c in CONDITIONS if c != "noise"])

@@ -97,9 +97,9 @@ def test_disturbance_enters_the_plant_at_the_right_time():
 
 
 def test_divergence_stops_the_run_and_keeps_an_incomplete_log(tmp_path):
-    # a 1e12 N m disturbance at t = 0.5 s throws the robot apart
+    # a 1e9 N m disturbance at t = 0.5 s throws the robot apart
     path = tmp_path / "boom.mcap"
-    scenario = compose("disturbance").with_parameters(disturbance={"start_s": 0.5, "amplitude_nm": 1e12})
+    scenario = compose("disturbance").with_parameters(disturbance={"start_s": 0.5, "amplitude_nm": 1e9})
     with pytest.raises(DivergenceError, match=r"at t = 0\.5\d\d s") as info:
         simulate(RunConfig(SHORT, "iopid", scenario=scenario), log_path=path)
     assert 0.5 <= info.value.time_s < 0.7

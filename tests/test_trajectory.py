@@ -321,7 +321,7 @@ def test_the_duration_and_the_path_length_are_checked_before_the_workspace(kinem
     with pytest.raises(TrajectoryError, match=r"lasts [0-9.e+]+ s; deltasim simulates at most 3600 s"):
         trajectory_from_dict({"name": "long", "waypoints_mm": back_and_forth, "dwell_s": 0.5})
     with pytest.raises(TrajectoryError, match=r"the path is 105\d(\.\d+)? m long; deltasim takes paths of at most 1000 m"):
-        trajectory_from_dict({"name": "far", "waypoints_mm": [[0, 0, 360], [0, 0, 800]] * 1200, "speed_mm_s": 1e5, "blend_s": 0.01})
+        trajectory_from_dict({"name": "far", "waypoints_mm": [[0, 0, 360], [0, 0, 800]] * 1200, "speed_mm_s": 1e4, "blend_s": 0.01})
 
 
 @pytest.mark.parametrize("key, value, message", [

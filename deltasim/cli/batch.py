@@ -11,6 +11,7 @@ from deltasim.cli.common import (
     ExitCode,
     add_robot_argument,
     add_scenario_arguments,
+    check_controller_args,
     model_default,
     output_folder,
     path_type,
@@ -70,6 +71,7 @@ def handle(args: argparse.Namespace) -> ExitCode:
     from deltasim.robot.folder import robot_folder
     from deltasim.trajectory import resolve_trajectory
 
+    check_controller_args(args.ctrl, args.ctrl_args)
     robot = robot_folder(args.robot)
     kinematics = DeltaKinematics(robot.geometry)  # named trajectories must fit this robot's workspace
     trajectories = [resolve_trajectory(t, kinematics) for t in dict.fromkeys(args.traj)]

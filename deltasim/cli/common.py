@@ -48,20 +48,37 @@ class ExitCode(enum.IntEnum):
     reports for any filter stopped that way; nothing is printed."""
 
 
+MAX_SHOWN_CHARACTERS = 60
+"""An argument echoed in an error message is cut to this many characters (a 100 KB argument is not a line)."""
+
+
+def shown(text: str) -> str:
+    """`text` quoted for an error message, cut to `MAX_SHOWN_CHARACTERS` with its length said."""
+    if len(text) <= MAX_SHOWN_CHARACTERS:
+        return repr(text)
+    return f"{text[:MAX_SHOWN_CHARACTERS]!r}... ({len(text)} characters)"
+
+
 class OneLineParser(argparse.ArgumentParser):
-    """argparse with one-line usage errors (the usage block is in --help)."""
+    """argparse with one-line usage errors (the usage block is in --help), long arguments cut short."""
 
     def error(self, message: str) -> NoReturn:
-        print(f"{self.prog}: error: {message} (see '{self.prog} --help')", file=sys.stderr)
+        import re
+
+        message = " ".join(message.split())  # one line, whatever the argument held
+        message = re.sub(r"'([^']{%d,})'" % (MAX_SHOWN_CHARACTERS + 1), lambda m: shown(m.group(1)), message)
+        print(f"{self.prog}: error: {message[:1000]} (see '{self.prog} --help')", file=sys.stderr)
         raise SystemExit(ExitCode.INPUT)
 
 
 def seed_type(text: str) -> int:
     """argparse type of --seed: a whole number in [0, 2**63)."""
     try:
-        value = int(text)
+        value = int(text) if len(text) <= 40 else None
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}") from None
+        value = None
+    if value is None:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {shown(text)}") from None
     if not 0 <= value < 2**63:
         raise argparse.ArgumentTypeError(f"expected a whole number in [0, 2**63), got {value}")
     return value
@@ -70,9 +87,11 @@ def seed_type(text: str) -> int:
 def positive_int(text: str) -> int:
     """argparse type: a whole number >= 1."""
     try:
-        value = int(text)
+        value = int(text) if len(text) <= 40 else None
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
+        value = None
+    if value is None:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {shown(text)}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {value}")
     return value
@@ -154,6 +173,17 @@ def scenario_from_args(args: argparse.Namespace, condition: str | None, scenario
 
 def _given(**values):
     return {k: v for k, v in values.items() if v is not None}
+
+
+def check_controller_args(controllers, ctrl_args: str | None) -> None:
+    """Refuse ``--ctrl-args`` when no controller named takes them (built-ins take their gains from
+    ``--gains``): ignored silently, they would look applied."""
+    from deltasim.control.plugins import ControllerSpec, parse_controller_args
+    from deltasim.errors import ConfigError
+
+    if parse_controller_args(ctrl_args) and all(ControllerSpec(c).is_builtin for c in controllers):
+        raise ConfigError(f"--ctrl-args are keyword arguments of a plug-in controller (FILE.py:NAME); {', '.join(controllers)} "
+                          "take(s) no arguments: their gains come from --gains, their model from --model")
 
 
 # -- the robot of `run`, `batch`, `replay`, `identify`, `tune` ---------------------------------------

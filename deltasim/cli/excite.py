@@ -8,18 +8,34 @@ from pathlib import Path
 
 from deltasim.cli.common import ExitCode, positive_int, seed_type
 
+MAX_DURATION_S = 600.0
+"""Longest design: the search costs about 0.2 s of CPU per second of trajectory at 250 candidates
+(T1 lasts 18 s; a longer identification run can repeat a design)."""
+MAX_CANDIDATES = 2000
+"""Most candidate waypoints: every step of the search scores a segment to each of them."""
 
-def _positive(unit: str):
+
+def _positive(unit: str, maximum: float | None = None, why: str = ""):
     def parse(text: str) -> float:
         try:
             value = float(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number in {unit}, got {text!r}") from None
+            raise argparse.ArgumentTypeError(f"expected a number in {unit}, got {text[:40]!r}") from None
         if not (value > 0 and math.isfinite(value)):
-            raise argparse.ArgumentTypeError(f"expected a positive number in {unit}, got {text}")
+            raise argparse.ArgumentTypeError(f"expected a positive number in {unit}, got {text[:40]}")
+        if maximum is not None and value > maximum:
+            raise argparse.ArgumentTypeError(f"{value:g} {unit} is more than {maximum:g} {unit}" + (f": {why}" if why else ""))
         return value
 
     return parse
+
+
+def _candidates(text: str) -> int:
+    value = positive_int(text)
+    if value > MAX_CANDIDATES:
+        raise argparse.ArgumentTypeError(f"{value} is more than {MAX_CANDIDATES} candidates (every step of the search scores a "
+                                         "segment to each; 250 is plenty)")
+    return value
 
 
 def add_parser(sub) -> None:
@@ -28,7 +44,8 @@ def add_parser(sub) -> None:
                        description="Choose waypoints for the 6-1-6 planner that minimise the condition number of the physical model's "
                                    "observation matrix (at most half of T1's), within the workspace and the limits you state.")
     p.add_argument("--out", type=Path, required=True, metavar="TRAJ.json", help="trajectory file to write (`deltasim run --traj TRAJ.json`)")
-    p.add_argument("--duration", type=_positive("s"), default=20.0, metavar="S", help="about this long (default %(default)s s; T1 is 18.2 s)")
+    p.add_argument("--duration", type=_positive("s", MAX_DURATION_S, "the search costs about 0.2 s of CPU per second of trajectory"),
+                   default=20.0, metavar="S", help="about this long (default %(default)s s; T1 is 18.2 s)")
     p.add_argument("--seed", type=seed_type, default=0, help="seed of the candidate points (default %(default)s)")
     p.add_argument("--max-joint-speed-deg-s", type=_positive("deg/s"), default=180.0, metavar="DEG_S",
                    help="joint-speed limit (default %(default)s deg/s)")
@@ -36,10 +53,10 @@ def add_parser(sub) -> None:
                    help="motor-torque limit on the model's feed-forward torque along the plan (default %(default)s N·m)")
     p.add_argument("--margin-deg", type=float, default=5.0, metavar="DEG",
                    help="distance kept from the shoulder stops and the rod ball joints' cones (default %(default)s deg)")
-    p.add_argument("--speed-mm-s", type=_positive("mm/s"), default=250.0, metavar="MM_S",
+    p.add_argument("--speed-mm-s", type=_positive("mm/s", 10000.0, "10 m/s, the fastest industrial deltas"), default=250.0, metavar="MM_S",
                    help="cruise speed, lowered if the joint-speed limit needs it (default %(default)s mm/s)")
     p.add_argument("--blend-s", type=_positive("s"), default=0.3, metavar="S", help="6-1-6 blend time (default %(default)s s)")
-    p.add_argument("--candidates", type=positive_int, default=250, metavar="N", help="candidate waypoints drawn (default %(default)s)")
+    p.add_argument("--candidates", type=_candidates, default=250, metavar="N", help="candidate waypoints drawn (default %(default)s)")
     p.add_argument("--model", default=None, metavar="PARAMS.json",
                    help="physical-model parameters for the torque check (default: the robot's own mass properties)")
     p.add_argument("--name", default="excite", help="the trajectory's name in logs (default %(default)s)")
@@ -49,8 +66,12 @@ def add_parser(sub) -> None:
 def handle(args: argparse.Namespace) -> ExitCode:
     """Design, print what it achieves beside T1, write the trajectory file."""
     from deltasim.dynamics import load_parameters
+    from deltasim.errors import ConfigError
     from deltasim.excitation import ExcitationLimits, design_excitation, write_trajectory
+    from deltasim.outputs import check_destination, check_name
 
+    check_name(args.name, "--name", ConfigError)  # it becomes part of the run's file names
+    check_destination(args.out, what="--out")  # before the search: never a run's log, a link or a folder
     limits = ExcitationLimits(joint_speed_rad_s=math.radians(args.max_joint_speed_deg_s), torque_nm=args.max_torque_nm, margin_deg=args.margin_deg)
     parameters = load_parameters(args.model) if args.model else None
     design = design_excitation(duration_s=args.duration, seed=args.seed, limits=limits, speed_m_s=args.speed_mm_s * 1e-3, blend_s=args.blend_s,

@@ -10,6 +10,7 @@ from deltasim.cli.common import (
     ExitCode,
     add_robot_argument,
     add_scenario_arguments,
+    check_controller_args,
     model_default,
     output_folder,
     path_type,
@@ -61,6 +62,7 @@ def handle(args: argparse.Namespace) -> ExitCode:
     route_mujoco_warnings_to_logging()
     ControllerSpec(args.ctrl).check()
     parse_controller_args(args.ctrl_args)
+    check_controller_args([args.ctrl], args.ctrl_args)
     scenario = scenario_from_args(args, args.condition, args.scenario)  # checks the values before the plant uses one
     robot = robot_folder(args.robot)
     plant = plant_for(scenario, robot.geometry, robot.path)

@@ -81,7 +81,11 @@ def _gains_from_dict(controller: str, entry: Any, origin: str) -> Gains:
     if bad:
         raise ConfigError(f"{origin}: '{controller}' gain(s) {', '.join(bad)} must be numbers, got "
                           + ", ".join(f"{f}={entry[f]!r}" for f in bad))
-    return cls(**{f: float(entry[f]) for f in fields})
+    gains = cls(**{f: float(entry[f]) for f in fields})
+    if gains.kp == gains.ki == gains.kd == 0.0:
+        raise ConfigError(f"{origin}: '{controller}' gains kp, ki and kd are all zero: the loop would have no feedback at all "
+                          "(the computed torque alone, open loop); give kp > 0")
+    return gains
 
 
 def load_gains_file(path: str | Path) -> dict[str, Gains]:

@@ -20,22 +20,40 @@ LENGTH_RANGE_M = (0.001, 10.0)
 MAX_LINK_MASS_KG = 1000.0
 
 
+GEAR_RATIO_RANGE = (0.01, 10000.0)
+"""Motor turns per shoulder turn: gearheads and harmonic drives reach a few hundred; outside this a
+wrong value is likelier than a drive (the shoulder sees N² times the motor's inertia)."""
+
+
 DIMENSION_FIELDS = ("base_radius_m", "platform_radius_m", "arm_length_m", "forearm_length_m", "parallelogram_width_m")
+
+
+SHAPE_LENGTH_FIELDS = ("base_height_m", "rod_radius_m", "platform_thickness_m", "arm_section_m")
+"""The other lengths of a description (the generated shapes, where the base hangs): the same range."""
 
 
 MASS_FIELDS = ("arm_mass_kg", "rod_mass_kg", "platform_mass_kg")
 
 
 def check_plausible(fields: dict) -> None:
+    """Refuse lengths outside `LENGTH_RANGE_M`, links over `MAX_LINK_MASS_KG` and gear ratios outside
+    `GEAR_RATIO_RANGE`, naming the field, its value, its unit and the range."""
     lo, hi = LENGTH_RANGE_M
-    for name in DIMENSION_FIELDS:
-        value = fields.get(name)
-        if isinstance(value, int | float) and value > 0 and not lo <= value <= hi:
-            raise GeometryError(f"geometry: {name} = {value:g} m is outside {lo:g}-{hi:g} m: is the unit right (lengths are in metres)?")
+    for name in (*DIMENSION_FIELDS, *SHAPE_LENGTH_FIELDS):
+        raw = fields.get(name)
+        for value in (raw if isinstance(raw, tuple | list) else (raw,)):
+            if isinstance(value, int | float) and not isinstance(value, bool) and value > 0 and not lo <= value <= hi:
+                raise GeometryError(f"geometry: {name} = {value:g} m is outside {lo * 1e3:g} mm - {hi:g} m: is the unit right "
+                                    "(lengths are in metres)?")
     for name in MASS_FIELDS:
         value = fields.get(name)
         if isinstance(value, int | float) and value > MAX_LINK_MASS_KG:
             raise GeometryError(f"geometry: {name} = {value:g} kg is more than {MAX_LINK_MASS_KG:g} kg: is the unit right?")
+    ratio = fields.get("gear_ratio")
+    glo, ghi = GEAR_RATIO_RANGE
+    if isinstance(ratio, int | float) and not isinstance(ratio, bool) and ratio > 0 and not glo <= ratio <= ghi:
+        raise GeometryError(f"geometry: gear_ratio = {ratio:g} is outside {glo:g}-{ghi:g} (motor turns per shoulder turn; "
+                            f"the shoulder would see {ratio:g}² times the motor inertia)")
 
 
 def validate_geometry(g: DeltaGeometry) -> None:
