@@ -66,7 +66,7 @@ class OneLineParser(argparse.ArgumentParser):
         import re
 
         message = " ".join(message.split())  # one line, whatever the argument held
-        message = re.sub(r"'([^']{%d,})'" % (MAX_SHOWN_CHARACTERS + 1), lambda m: shown(m.group(1)), message)
+        message = re.sub("'([^']{" + str(MAX_SHOWN_CHARACTERS + 1) + ",})'", lambda m: shown(m.group(1)), message)
         print(f"{self.prog}: error: {message[:1000]} (see '{self.prog} --help')", file=sys.stderr)
         raise SystemExit(ExitCode.INPUT)
 
