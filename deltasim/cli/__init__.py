@@ -169,7 +169,7 @@ class _DeferredStdout:
     finishes what it writes to files (nothing computed is lost to a closed pipe); `main` reports
     the failure once the command is done."""
 
-    def __init__(self, stream):
+    def __init__(self, stream) -> None:
         self._stream = stream
         self.failure: OSError | None = None
 
@@ -196,7 +196,7 @@ class _DeferredStdout:
 def _stdout_failures_deferred() -> Iterator[_DeferredStdout]:
     real = sys.stdout
     guarded = _DeferredStdout(real)
-    sys.stdout = guarded  # type: ignore[assignment]
+    sys.stdout = guarded
     try:
         yield guarded
     finally:
