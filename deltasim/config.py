@@ -6,6 +6,7 @@ import dataclasses
 import errno
 import json
 import os
+import stat
 from pathlib import Path
 from typing import Any
 
@@ -40,9 +41,17 @@ def read_capped(path: str | os.PathLike, cap_bytes: int, what: str, error: type[
     if path.is_dir():
         raise error(f"{what} {path} is a folder, not a file")
     try:
-        size = path.stat().st_size
+        info = path.stat()
+        if not stat.S_ISREG(info.st_mode):  # a FIFO without a writer would block for ever, a device never ends
+            raise error(f"{what} {path} is {_not_regular(info.st_mode)}, not a regular file; deltasim reads inputs of known size")
+        size = info.st_size
         if size <= cap_bytes:
-            with open(path, "rb") as f:
+            # O_NONBLOCK: a FIFO put in its place since the check does not block the open
+            fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+            with open(fd, "rb") as f:
+                if not stat.S_ISREG(os.fstat(fd).st_mode):
+                    raise error(f"{what} {path} is not a regular file; deltasim reads inputs of known size")
+                os.set_blocking(fd, True)
                 data = f.read(cap_bytes + 1)
     except OSError as exc:
         hint = " (a symbolic link loop)" if exc.errno == errno.ELOOP else ""
@@ -52,6 +61,16 @@ def read_capped(path: str | os.PathLike, cap_bytes: int, what: str, error: type[
     if len(data) > cap_bytes:  # grew while being read, or a device
         raise error(f"{what} {path}: larger than the {cap_bytes} bytes a {what} may be")
     return data
+
+
+def _not_regular(mode: int) -> str:
+    if stat.S_ISFIFO(mode):
+        return "a FIFO (named pipe)"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "a device"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    return "not a regular file"
 
 
 def read_json_file(path: str | os.PathLike, what: str, error: type[Exception]) -> Any:

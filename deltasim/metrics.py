@@ -45,6 +45,7 @@ __all__ = [
     "flatten",
     "format_table",
     "indexes_from_log",
+    "indexes_from_log_file",
     "load_paper_results",
     "paper_indexes",
     "performance_indexes",
@@ -206,6 +207,86 @@ def indexes_from_log(run: RunLog, start_s: float | None = None, end_s: float | N
         )
     except ValueError as exc:  # what a log holds is the user's input, not the caller's
         raise LogError(f"{run.path}: {exc}") from None
+
+
+_INDEX_SIGNALS = ("reference_position_mm", "platform_position_mm", "reference_alpha_rad", "alpha_rad",
+                  "reference_alpha_dot_rad_s", "alpha_dot_rad_s")
+"""The logged fields eq. (43)-(46) read besides the torque (`indexes_from_log`'s)."""
+
+
+class _CompensatedSum:
+    """Neumaier's compensated sum of arrays: the sum of a long run's block sums is as exact as one
+    sum over the whole run (so a streamed index equals the run's to round-off)."""
+
+    def __init__(self) -> None:
+        self.total: np.ndarray | float = 0.0
+        self.error: np.ndarray | float = 0.0
+
+    def add(self, x: np.ndarray) -> None:
+        t = self.total + x
+        self.error = self.error + np.where(np.abs(self.total) >= np.abs(x), (self.total - t) + x, (x - t) + self.total)
+        self.total = t
+
+    @property
+    def value(self) -> np.ndarray:
+        return np.asarray(self.total + self.error)
+
+
+def indexes_from_log_file(path: str | os.PathLike):
+    """`indexes_from_log` of a log file, read a chunk at a time: memory independent of the log's
+    length (``replay --metrics`` on an hour's run). Returns (indexes, the log's `LogSummary`).
+
+    Raises
+    ------
+    LogError
+        If the log holds no control step, or a channel the indexes need is not finite at some
+        step (the message names the log, the channel and the step).
+    """
+    from deltasim.logs import fold_steps
+
+    name = os.fspath(path)
+    state: dict = {}
+
+    def start() -> None:
+        state.update(sums={key: _CompensatedSum() for key in ("position", "joint", "torque", "tracking")},
+                     commanded=_CompensatedSum(), steps=0, applied_nan=0)
+
+    def fold(block) -> None:
+        if block is None:  # the reader starts over
+            start()
+            return
+        n0 = state["steps"]
+        for field in (*_INDEX_SIGNALS, "torque_nm"):
+            _check_finite(name, field, block[field], n0)
+        applied = block["applied_torque_nm"]
+        missing = np.isnan(applied).all(axis=1)  # a log from before the applied torque was logged
+        state["applied_nan"] += int(missing.sum())
+        if not missing.all() or state["applied_nan"] != n0 + len(missing):  # logged (for some steps at least): finite
+            _check_finite(name, "applied_torque_nm", applied, n0)
+        b = block
+        sums = square_sums(b["reference_position_mm"], b["platform_position_mm"], b["reference_alpha_rad"], b["alpha_rad"],
+                           b["reference_alpha_dot_rad_s"], b["alpha_dot_rad_s"], np.where(missing[:, None], 0.0, applied))
+        for key, value in sums.items():
+            state["sums"][key].add(value)
+        state["commanded"].add(np.sum(np.square(block["torque_nm"]), axis=0))
+        state["steps"] = n0 + len(missing)
+
+    start()
+    summary = fold_steps(path, fold, (*_INDEX_SIGNALS, "torque_nm", "applied_torque_nm"))
+    n = state["steps"]
+    if n == 0:
+        raise LogError(f"{name}: holds no control step; no index to compute")
+    sums = {key: total.value for key, total in state["sums"].items()}
+    if state["applied_nan"] == n:  # a log written before the applied torque was: the commanded one, as `indexes_from_log`
+        sums["torque"] = state["commanded"].value
+    return performance_indexes_from_sums(sums, n), summary
+
+
+def _check_finite(name: str, field: str, values: np.ndarray, first_step: int) -> None:
+    bad = ~np.isfinite(values)
+    if bad.any():
+        row = int(np.argwhere(bad)[0][0])
+        raise LogError(f"{name}: {field} is not finite at sample {first_step + row} ({values[row].tolist()})")
 
 
 def flatten(indexes: Mapping[str, Mapping[str, float]]) -> list[tuple[str, str, float]]:

@@ -34,7 +34,10 @@ from deltasim.errors import ConfigError, LogError
 from deltasim.outputs import publishing
 
 __all__ = [
+    "check_video_destination",
+    "check_video_length",
     "check_video_options",
+    "check_viewer",
     "compare_indexes",
     "estimated_render_s",
     "format_info",
@@ -43,6 +46,7 @@ __all__ = [
     "metrics_file_for",
     "read_log",
     "read_recorded_indexes",
+    "read_summary",
     "render_video",
     "replay_qpos",
     "replayed_indexes",
@@ -52,6 +56,13 @@ __all__ = [
 ]
 
 MAX_VIDEO_SIDE_PX = 4096
+MAX_FPS = 240.0
+"""Highest video frame rate (high-speed playback; players show at most this)."""
+MAX_VIDEO_FRAMES = 100_000
+"""Most frames a video may have: about 3.5 hours of software rendering at `RENDER_S_PER_FRAME`
+(an hour's run at 30 fps is 108 000 frames: use --speed or a lower --fps)."""
+VIDEO_SUFFIXES = (".mp4", ".mov", ".mkv")
+"""Containers the H.264 video is written in (ffmpeg chooses by the suffix)."""
 PATH_SEGMENTS = 300
 """The paths drawn in the video and the viewer use at most this many segments each."""
 PATH_RADIUS_M = 0.0025
@@ -80,8 +91,17 @@ import mujoco  # noqa: E402
 
 
 # -- what a log holds --------------------------------------------------------------------------
+def _check_exists(path: Path) -> None:
+    try:
+        path.stat()
+    except FileNotFoundError:
+        raise LogError(f"{path}: no such file") from None
+    except OSError as exc:  # a symlink loop, a folder it cannot enter, ...
+        raise LogError(f"{path}: cannot read: {exc.strerror or exc}") from None
+
+
 def read_log(path: str | Path):
-    """The `RunLog` of `path` (complete or not; `RunLog.complete` says which).
+    """The `RunLog` of `path` (complete or not; `RunLog.complete` says which): every step in memory.
 
     Raises
     ------
@@ -91,13 +111,25 @@ def read_log(path: str | Path):
     from deltasim.logs import read_run
 
     path = Path(path)
-    try:
-        path.stat()
-    except FileNotFoundError:
-        raise LogError(f"{path}: no such file") from None
-    except OSError as exc:  # a symlink loop, a folder it cannot enter, ...
-        raise LogError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    _check_exists(path)
     return read_run(path)
+
+
+def read_summary(path: str | Path):
+    """The `deltasim.logs.LogSummary` of `path`: status, metadata, channels and the steps' span,
+    from the log's summary and index alone when it is whole (``--info`` on an hour's log reads a
+    few kilobytes), by one pass in the memory of one chunk when it is cut.
+
+    Raises
+    ------
+    LogError
+        If the file does not exist or is not a readable run log.
+    """
+    from deltasim.logs import read_log_summary
+
+    path = Path(path)
+    _check_exists(path)
+    return read_log_summary(path)
 
 
 def _control_period_s(run) -> float:
@@ -105,15 +137,27 @@ def _control_period_s(run) -> float:
     if isinstance(dt, (int, float)) and dt > 0:
         return float(dt)
     if len(run) > 1:
+        if hasattr(run, "first_time_s"):  # a summary: the mean step
+            return (float(run.last_time_s) - float(run.first_time_s)) / (len(run) - 1)
         return float(np.median(np.diff(run.time_s)))
     return 0.001
 
 
 def log_duration_s(run) -> float:
-    """Time the logged steps cover: (number of steps) × control period (0 for an empty log)."""
+    """Time the logged steps cover: (number of steps) × control period (0 for an empty log).
+
+    `run` is a `RunLog` or a `LogSummary` (its first and last step times)."""
     if len(run) == 0:
         return 0.0
-    return float(run.time_s[-1] - run.time_s[0]) + _control_period_s(run)
+    first, last = _span(run)
+    return float(last - first) + _control_period_s(run)
+
+
+def _span(run) -> tuple[float, float]:
+    """(first, last) logged step time of a `RunLog` or a `LogSummary`."""
+    if hasattr(run, "first_time_s"):
+        return float(run.first_time_s), float(run.last_time_s)
+    return float(run.time_s[0]), float(run.time_s[-1])
 
 
 def video_frame_count(duration_s: float, fps: float, speed: float = 1.0) -> int:
@@ -274,7 +318,7 @@ def render_video(run, out_path: str | Path, fps: float = 30.0, width: int = 640,
                 writer = imageio.get_writer(temporary, fps=fps, codec="libx264", macro_block_size=2,
                                             ffmpeg_log_level="error", pixelformat="yuv420p")
             except Exception as exc:
-                raise ConfigError(f"--video: cannot write {out_path}: {str(exc).splitlines()[0]}") from None
+                raise ConfigError(f"--video: cannot write {out_path}: {_first_line(exc)}") from None
             try:
                 for k, step in enumerate(steps.tolist()):
                     plant.set_configuration(qpos[k])
@@ -286,22 +330,93 @@ def render_video(run, out_path: str | Path, fps: float = 30.0, width: int = 640,
                     writer.append_data(renderer.render())
                     if progress is not None:
                         progress((k + 1) / len(steps))
+            except (OSError, RuntimeError, BrokenPipeError) as exc:  # ffmpeg stopped (a full disk, a vanished folder)
+                raise ConfigError(f"--video: writing {out_path} failed: {_first_line(exc)}") from None
             finally:
-                writer.close()
+                try:
+                    writer.close()
+                except (OSError, RuntimeError) as exc:
+                    raise ConfigError(f"--video: writing {out_path} failed: {_first_line(exc)}") from None
     finally:
         renderer.close()
     return out_path, len(steps), time.perf_counter() - started
 
 
+def _first_line(exc: BaseException) -> str:
+    """An exception's first non-empty line, without the temporary file's hidden name (the user named another)."""
+    import re
+
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    text = lines[0] if lines else type(exc).__name__
+    return re.sub(r"\S*/\.[^/\s]*\.[0-9a-f]{8}\.tmp\.\w+", "the video file", text)
+
+
 def check_video_options(fps: float, width: int, height: int, speed: float) -> None:
-    """Raise `ConfigError` unless fps and speed are positive and the frame size even, in [16, 4096] px."""
-    if not (math.isfinite(fps) and fps > 0):
-        raise ConfigError(f"--fps must be a positive number, got {fps!r}")
+    """Raise `ConfigError` unless fps is in (0, `MAX_FPS`], speed positive and the frame size even, in [16, 4096] px."""
+    if not (math.isfinite(fps) and 0 < fps <= MAX_FPS):
+        raise ConfigError(f"--fps must be a frame rate in (0, {MAX_FPS:g}] frames/s, got {fps!r}")
     if not (math.isfinite(speed) and speed > 0):
         raise ConfigError(f"--speed must be a positive number, got {speed!r}")
     for name, value in (("--width", width), ("--height", height)):
         if not (16 <= value <= MAX_VIDEO_SIDE_PX) or value % 2:
             raise ConfigError(f"{name} must be an even number of pixels in [16, {MAX_VIDEO_SIDE_PX}], got {value}")
+
+
+def check_video_length(duration_s: float, fps: float, speed: float, width: int, height: int) -> int:
+    """The frame count of a video of a log lasting `duration_s`; `ConfigError` above `MAX_VIDEO_FRAMES`
+    (with the rendering time it would take), before anything is allocated or rendered."""
+    frames = video_frame_count(duration_s, fps, speed)
+    if frames > MAX_VIDEO_FRAMES:
+        hours = estimated_render_s(frames, width, height) / 3600.0
+        raise ConfigError(f"the video would have {frames} frames ({duration_s:.4g} s of log at {fps:g} fps and speed {speed:g}), "
+                          f"about {hours:.3g} hours of rendering; at most {MAX_VIDEO_FRAMES} frames: raise --speed or lower --fps")
+    return frames
+
+
+def check_video_destination(path: str | Path) -> Path:
+    """Refuse (`ConfigError`/`OutputError`) a video path that could not be written whole, before rendering:
+    a suffix ffmpeg would not write H.264 into, a missing or read-only folder, a read-only file, a
+    link, a run's file (`deltasim.outputs.check_destination`)."""
+    import stat
+
+    from deltasim.outputs import check_destination
+
+    path = Path(path)
+    if path.suffix.lower() not in VIDEO_SUFFIXES:
+        raise ConfigError(f"--video {path}: the video is H.264 in an MP4, MOV or MKV file; name it {path.stem}.mp4")
+    check_destination(path, what="--video")
+    folder = path.parent
+    if not folder.is_dir():
+        raise ConfigError(f"--video {path}: folder {folder} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ConfigError(f"--video {path}: cannot write into the folder {folder} (permission denied)")
+    if path.exists() and not path.stat().st_mode & (stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH):
+        raise ConfigError(f"--video {path} exists and is read-only; deltasim does not replace a file you protected: "
+                          "choose another name, or make it writable")
+    return path
+
+
+def check_viewer() -> None:
+    """Refuse (`ConfigError`) to start the MuJoCo viewer without a display it can open: no DISPLAY,
+    or an X server that does not answer (checked with GLFW, quietly: no GLFW lines, no MUJOCO_LOG.TXT)."""
+    if not has_display():
+        raise ConfigError("no display (DISPLAY is not set) for the MuJoCo viewer; render offscreen instead with --video out.mp4")
+    try:
+        import glfw
+    except ImportError:
+        return  # the viewer itself will say
+    messages: list[str] = []
+    previous = glfw.set_error_callback(lambda code, text: messages.append(text.decode(errors="replace") if isinstance(text, bytes) else str(text)))
+    try:
+        opened = bool(glfw.init())
+    finally:
+        glfw.terminate()
+        glfw.set_error_callback(previous)  # type: ignore[arg-type]
+    if not opened:
+        where = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+        why = messages[0] if messages else "GLFW could not start"
+        raise ConfigError(f"the display {where} does not open for the MuJoCo viewer ({why}); "
+                          "render offscreen instead with --video out.mp4")
 
 
 # -- viewer ------------------------------------------------------------------------------------
@@ -315,6 +430,7 @@ def view(run, speed: float = 1.0, robot_dir: str | Path | None = None) -> None:
 
     plant = _replay_plant(run, robot_dir)
     frame_rate_hz = 60.0
+    check_video_length(log_duration_s(run), frame_rate_hz, speed, 640, 480)  # the viewer's poses are computed ahead too
     steps = video_frame_steps(run.time_s, frame_rate_hz, speed, log_duration_s(run))
     if steps[-1] != len(run) - 1:  # end on the last logged pose, which stays until the window closes
         steps = np.append(steps, len(run) - 1)
@@ -339,13 +455,15 @@ def _compact(value) -> str:
 
 
 def format_info(run) -> str:
-    """Human-readable description of a log: status, duration, run identity, channels."""
+    """Human-readable description of a log (a `LogSummary` or a `RunLog`): status, duration, run
+    identity, channels."""
     meta = run.metadata if isinstance(run.metadata, dict) else {}
     n = len(run)
     lines = [f"log:         {run.path}"]
     lines.append("status:      complete" if run.complete else f"status:      INCOMPLETE: {run.reason}")
     if n:
-        lines.append(f"duration:    {log_duration_s(run):.3f} s ({n} steps, t = {run.time_s[0]:.3f} to {run.time_s[-1]:.3f} s)")
+        first, last = _span(run)
+        lines.append(f"duration:    {log_duration_s(run):.3f} s ({n} steps, t = {first:.3f} to {last:.3f} s)")
     else:
         lines.append("duration:    0 s (no control step logged)")
     if run.end_time_s is not None:

@@ -37,21 +37,30 @@ def handle(args: argparse.Namespace) -> ExitCode:
 
     route_mujoco_warnings_to_logging()
     log_path = Path(args.log)
+    viewer = not (args.info or args.metrics or args.plot or args.video is not None)
     if args.video is not None:  # before reading: a long log need not be read to learn the size is odd
         replay.check_video_options(args.fps, args.width, args.height, args.speed)
-    run = replay.read_log(log_path)
-    if args.robot is not None or args.video is not None or not (args.info or args.metrics or args.plot):
+        replay.check_video_destination(args.video)
+    if viewer:
+        replay.check_viewer()  # a display that opens, before the log is read
+    summary = replay.read_summary(log_path)  # the summary and index only, for a whole log
+    if args.robot is not None or args.video is not None or viewer:
         from deltasim.robot.folder import robot_of_run
 
-        robot_of_run(run.metadata, args.robot, where=str(log_path))  # the log's robot, found before any work
-    if not run.complete:
-        print(f"deltasim: note: {log_path} is incomplete ({run.reason}); replaying the {len(run)} steps it holds",
+        robot_of_run(summary.metadata, args.robot, where=str(log_path))  # the log's robot, found before any work
+    if args.video is not None:  # the frame count is known from the summary: refused before any frame
+        replay.check_video_length(replay.log_duration_s(summary), args.fps, args.speed, args.width, args.height)
+    if not summary.complete:
+        print(f"deltasim: note: {log_path} is incomplete ({summary.reason}); replaying the {len(summary)} steps it holds",
               file=sys.stderr)
     status = ExitCode.OK
     if args.info:
-        print(replay.format_info(run))
+        print(replay.format_info(summary))
     if args.metrics:
-        status = max(status, _print_metrics(run, log_path))
+        status = max(status, _print_metrics(log_path))
+    if not (args.plot or args.video is not None or viewer):
+        return status
+    run = replay.read_log(log_path)  # every step: the figures, the video and the viewer draw them all
     if args.plot:
         from deltasim.plots import plot_run
 
@@ -69,21 +78,18 @@ def handle(args: argparse.Namespace) -> ExitCode:
                                                    robot_dir=args.robot)
         print(f"video:   {path} ({frames} frames, {args.width}x{args.height} at {args.fps:g} fps, "
               f"speed {args.speed:g}; rendered in {wall_s:.1f} s)")
-    if not (args.info or args.metrics or args.plot or args.video is not None):
-        if not replay.has_display():
-            print("deltasim: no display (DISPLAY is not set) for the MuJoCo viewer; "
-                  "render offscreen instead with --video out.mp4", file=sys.stderr)
-            return ExitCode.INPUT
+    if viewer:
         replay.view(run, args.speed, robot_dir=args.robot)
     return status
 
 
-def _print_metrics(run, log_path: Path) -> ExitCode:
-    """Print the indexes recomputed from the log and how they compare with its metrics file."""
-    from deltasim.metrics import format_table
-    from deltasim.replay import METRICS_RELATIVE_TOLERANCE, compare_indexes, metrics_file_for, read_recorded_indexes, replayed_indexes
+def _print_metrics(log_path: Path) -> ExitCode:
+    """Print the indexes recomputed from the log (streamed: memory independent of its length) and
+    how they compare with its metrics file."""
+    from deltasim.metrics import format_table, indexes_from_log_file
+    from deltasim.replay import METRICS_RELATIVE_TOLERANCE, compare_indexes, metrics_file_for, read_recorded_indexes
 
-    indexes = replayed_indexes(run)
+    indexes, _ = indexes_from_log_file(log_path)
     print(format_table(indexes))
     recorded_path = metrics_file_for(log_path)
     recorded = read_recorded_indexes(recorded_path)

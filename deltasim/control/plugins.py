@@ -131,7 +131,7 @@ def load_controller(spec: ControllerSpec, dt_s: float, args: dict[str, Any]) -> 
 
 def _module_from_file(path: Path, spec_text: str):
     """Import a controller's source file as a private module; (module, SHA-256 of the source)."""
-    if not path.is_file():
+    if not path.exists():
         raise ConfigError(f"controller {spec_text!r}: no such file {path}")
     source = read_capped(path, MAX_CONTROLLER_FILE_BYTES, "controller file", ConfigError)
     sha256 = hashlib.sha256(source).hexdigest()

@@ -192,8 +192,10 @@ def read_drive_log(path: str | Path) -> DriveLog:
     path = Path(path)
     if path.is_dir():
         raise LogError(f"{path} is a folder, not a log file")
-    if not path.is_file():
+    if not path.exists():
         raise LogError(f"{path}: no such log file")
+    if not path.is_file():
+        raise LogError(f"{path}: not a regular file (a FIFO or a device); a run log is a file of known size")
     try:
         run = read_run(path)
     except LogError as exc:

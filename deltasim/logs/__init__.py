@@ -18,7 +18,17 @@ MCAP format specification, https://mcap.dev/spec
 """
 
 from deltasim.logs.format import CHANNEL_SCHEMAS, EVENTS_TOPIC, METADATA_NAME, METADATA_TOPIC, STATUS_NAME
-from deltasim.logs.reader import MAX_RECORD_BYTES, RunLog, list_channels, read_channel, read_metadata, read_run
+from deltasim.logs.reader import (
+    MAX_RECORD_BYTES,
+    LogSummary,
+    RunLog,
+    fold_steps,
+    list_channels,
+    read_channel,
+    read_log_summary,
+    read_metadata,
+    read_run,
+)
 from deltasim.logs.writer import RunLogWriter
 from deltasim.record import CONTROL_TOPIC, REFERENCE_TOPIC, STATE_TOPIC
 
@@ -32,10 +42,13 @@ __all__ = [
     "REFERENCE_TOPIC",
     "STATE_TOPIC",
     "STATUS_NAME",
+    "LogSummary",
     "RunLog",
     "RunLogWriter",
+    "fold_steps",
     "list_channels",
     "read_channel",
+    "read_log_summary",
     "read_metadata",
     "read_run",
 ]

@@ -51,6 +51,7 @@ from deltasim.record import (
     FIELDS,
     STATE_TOPIC,
     TIME_FIELD,
+    Field,
     StepRecord,
 )
 
@@ -98,9 +99,18 @@ class _LogFile:
     def __init__(self, path: str | os.PathLike):
         self.name = os.fspath(path)
         try:
-            self.file = open(path, "rb")
+            # O_NONBLOCK: a FIFO without a writer must not block the open (it is refused below)
+            fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
         except OSError as exc:
             raise LogError(f"{self.name}: cannot read: {exc.strerror or exc}") from None
+        try:
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                raise LogError(f"{self.name}: not a regular file (a FIFO, device or folder); a run log is a file of known size")
+            os.set_blocking(fd, True)
+            self.file = open(fd, "rb")
+        except BaseException:
+            os.close(fd)
+            raise
         try:
             magic = self.file.read(len(MCAP_MAGIC))
             if not magic:
@@ -178,8 +188,9 @@ def _decompress(name: str, offset: int, compression: str, data, size: int) -> by
 class _Collector:
     """Gathers channels, schemas, message counts and the messages of the channels asked for."""
 
-    def __init__(self, topics: frozenset[str] | None):
+    def __init__(self, topics: frozenset[str] | None, consumer: _Consumer | None = None):
         self.topics = topics  # None: every channel's messages
+        self.consumer = consumer  # takes (and clears) the messages kept after every chunk: memory stays one chunk's
         self.channels: dict[int, Channel] = {}
         self.schemas: dict[int, Schema] = {}
         self.messages: dict[int, _Messages] = {}
@@ -221,6 +232,12 @@ class _Collector:
         if crc and zlib.crc32(data) != crc:
             raise _corrupted(name, "chunk (CRC mismatch)", offset)
         self.records(name, offset, data)
+        self.drain()
+
+    def drain(self) -> None:
+        """Hand the messages kept so far to the consumer, if there is one (they are then cleared)."""
+        if self.consumer is not None:
+            self.consumer.take(self)
 
     def records(self, name: str, offset: int, data: bytes) -> None:
         """The Message, Channel and Schema records inside a decompressed chunk."""
@@ -322,7 +339,8 @@ def _read_record(log: _LogFile, offset: int, length: int, opcode: int, what: str
     return record[9:]
 
 
-def _scan_indexed(log: _LogFile, summary: _Summary, topics: frozenset[str] | None, metadata_only: str | None) -> _Scan | None:
+def _scan_indexed(log: _LogFile, summary: _Summary, topics: frozenset[str] | None, metadata_only: str | None,
+                  consumer: _Consumer | None = None) -> _Scan | None:
     """Read through the summary: metadata by its index, only the chunks holding the channels asked for.
 
     None if the summary cannot account for every message (no statistics, or messages outside the
@@ -330,7 +348,7 @@ def _scan_indexed(log: _LogFile, summary: _Summary, topics: frozenset[str] | Non
     """
     if summary.statistics is None:
         return None
-    collect = _Collector(topics)
+    collect = _Collector(topics, consumer)
     collect.schemas.update(summary.schemas)
     for channel in summary.channels.values():
         collect.channel(channel)
@@ -353,7 +371,7 @@ def _scan_indexed(log: _LogFile, summary: _Summary, topics: frozenset[str] | Non
         collect.chunk(log.name, index.chunk_start_offset, body)
     expected = dict(summary.statistics.channel_message_counts)
     for cid in wanted:
-        if len(collect.messages[cid].data) != expected.get(cid, 0):
+        if collect.counts.get(cid, 0) != expected.get(cid, 0):
             return None
     # Counts of the channels not read come from the statistics (the chunks read counted theirs).
     collect.counts = {cid: expected.get(cid, 0) for cid in summary.channels}
@@ -363,7 +381,8 @@ def _scan_indexed(log: _LogFile, summary: _Summary, topics: frozenset[str] | Non
 _BODY_NEEDED = {int(op) for op in (Opcode.HEADER, Opcode.CHUNK, Opcode.MESSAGE, Opcode.CHANNEL, Opcode.SCHEMA, Opcode.METADATA)}
 
 
-def _scan_stream(log: _LogFile, topics: frozenset[str] | None, metadata_only: str | None) -> _Scan:
+def _scan_stream(log: _LogFile, topics: frozenset[str] | None, metadata_only: str | None,
+                 consumer: _Consumer | None = None) -> _Scan:
     """Parse the file record by record, stopping quietly at a cut and loudly at corruption.
 
     A record whose declared length runs past the end of the file is a cut (a killed writer):
@@ -372,7 +391,7 @@ def _scan_stream(log: _LogFile, topics: frozenset[str] | None, metadata_only: st
     is corruption: LogError. With `metadata_only`, stops at the metadata record of that name.
     """
     name, size, f = log.name, log.size, log.file
-    collect = _Collector(topics)
+    collect = _Collector(topics, consumer)
     pos = len(MCAP_MAGIC)
     truncated_at: int | None = None
     has_footer = False
@@ -422,6 +441,8 @@ def _scan_stream(log: _LogFile, topics: frozenset[str] | None, metadata_only: st
                 if sink is not None:
                     sink.times.append(log_time)
                     sink.data.append(body[MESSAGE_FIXED_LEN:])
+                    if len(sink.times) >= _DRAIN_MESSAGES:  # messages outside chunks (another writer): in batches too
+                        collect.drain()
             elif opcode == Opcode.CHANNEL:
                 collect.channel(Channel.read(_stream(body)))
             elif opcode == Opcode.SCHEMA:
@@ -442,23 +463,28 @@ def _scan_stream(log: _LogFile, topics: frozenset[str] | None, metadata_only: st
         truncated_at = pos if not has_footer else None
     if not seen_header:
         raise LogError(f"{name}: no MCAP header: file ends after {size} bytes")
+    collect.drain()
     return collect.result(truncated_at, has_footer)
 
 
-def _scan(path: str | os.PathLike, topics: Iterable[str] | None = None, metadata_only: str | None = None) -> _Scan:
+def _scan(path: str | os.PathLike, topics: Iterable[str] | None = None, metadata_only: str | None = None,
+          consumer: _Consumer | None = None) -> _Scan:
     """Read a log: channels, message counts, metadata, and the messages of `topics` (None: all; empty: none).
 
     Uses the summary and the chunk index when the file has them, else (a cut log) scans it
-    record by record.
+    record by record. With a `consumer`, the messages kept are handed to it after every chunk
+    (and cleared), so memory holds one chunk's messages whatever the log's length.
     """
     wanted = None if topics is None else frozenset(topics)
     with _LogFile(path) as log:
         summary = _read_summary(log)
         if summary is not None:
-            scan = _scan_indexed(log, summary, wanted, metadata_only)
+            scan = _scan_indexed(log, summary, wanted, metadata_only, consumer)
             if scan is not None:
                 return scan
-        return _scan_stream(log, wanted, metadata_only)
+            if consumer is not None:  # the index did not account for every message: read it all again
+                consumer.restart()
+        return _scan_stream(log, wanted, metadata_only, consumer)
 
 
 def list_channels(path: str | os.PathLike) -> dict[str, tuple[str, int]]:
@@ -621,11 +647,63 @@ def read_run(path: str | os.PathLike) -> RunLog:
     elif METADATA_TOPIC in by_topic and (described := scan.messages.get(by_topic[METADATA_TOPIC])) and described.data:
         metadata = _decode_payloads(name, METADATA_TOPIC, described.data[:1])[0]
 
+    complete, reason, end_time_s = _status_of(scan)
+    channel_info = _channel_info(scan)
+    return RunLog(
+        path=name,
+        metadata=metadata,
+        complete=complete,
+        reason=reason,
+        end_time_s=end_time_s,
+        record=StepRecord(arrays),
+        channels=channel_info,
+    )
+
+
+# -- streaming: a log of any length in the memory of one chunk ---------------------------------------
+_DRAIN_MESSAGES = 30_000
+"""Messages written outside chunks are handed on in batches of this many."""
+
+
+class _Consumer:
+    """Takes the kept messages after every chunk (`_Collector.drain`); `restart` forgets all it took."""
+
+    def take(self, collect: _Collector) -> None:
+        raise NotImplementedError
+
+    def restart(self) -> None:
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class LogSummary:
+    """What a log says about itself without its steps: for ``replay --info``.
+
+    `steps` counts the /state messages (one per logged control step); `first_time_s` and
+    `last_time_s` are the first and last of their times (None for a log without a step).
+    """
+
+    path: str
+    metadata: dict
+    complete: bool
+    reason: str
+    end_time_s: float | None
+    channels: dict
+    steps: int
+    first_time_s: float | None
+    last_time_s: float | None
+
+    def __len__(self) -> int:
+        return self.steps
+
+
+def _status_of(scan: _Scan) -> tuple[bool, str, float | None]:
+    """(complete, reason, end time) from the status record and how the scan ended."""
     status = decode_metadata_record(scan.metadata.get(STATUS_NAME, {}))
     end_time_s = status.get("end_time_s")
     if STATUS_NAME not in scan.metadata:
         complete = False
-        reason = "no status record: the writer never closed the log (killed or crashed)"
+        reason = "no status record: the writer never closed the log (killed, crashed, or its disk filled up)"
     else:
         complete = bool(status.get("complete", False))
         reason = str(status.get("reason", ""))
@@ -633,14 +711,251 @@ def read_run(path: str | os.PathLike) -> RunLog:
         complete = False
         cut = f"file truncated at byte {scan.truncated_at}"
         reason = f"{reason}; {cut}" if reason else cut
+    return complete, reason, None if end_time_s is None else float(end_time_s)
 
-    channel_info = _channel_info(scan)
-    return RunLog(
-        path=name,
-        metadata=metadata,
-        complete=complete,
-        reason=reason,
-        end_time_s=None if end_time_s is None else float(end_time_s),
-        record=StepRecord(arrays),
-        channels=channel_info,
-    )
+
+def _metadata_of(name: str, scan: _Scan, first_description: bytes | None) -> dict:
+    if METADATA_NAME in scan.metadata:
+        return decode_metadata_record(scan.metadata[METADATA_NAME])
+    if first_description is not None:
+        return _decode_payloads(name, METADATA_TOPIC, [first_description])[0]
+    return {}
+
+
+class _Span(_Consumer):
+    """Keeps the first /metadata message and the first and last /state times, nothing else."""
+
+    def __init__(self) -> None:
+        self.restart()
+
+    def restart(self) -> None:
+        self.first: int | None = None
+        self.last: int | None = None
+        self.description: bytes | None = None
+
+    def note(self, collect: _Collector) -> None:
+        """Read the span from the messages kept (without clearing them)."""
+        for cid, messages in collect.messages.items():
+            channel = collect.channels.get(cid)
+            if channel is not None and messages.times:
+                if channel.topic == STATE_TOPIC:
+                    self.first = messages.times[0] if self.first is None else self.first
+                    self.last = messages.times[-1]
+                elif channel.topic == METADATA_TOPIC and self.description is None:
+                    self.description = bytes(messages.data[0])
+
+    def take(self, collect: _Collector) -> None:
+        self.note(collect)
+        for messages in collect.messages.values():
+            del messages.times[:]
+            messages.data.clear()
+
+    def summary(self, name: str, scan: _Scan, steps: int) -> LogSummary:
+        complete, reason, end_time_s = _status_of(scan)
+        return LogSummary(path=name, metadata=_metadata_of(name, scan, self.description), complete=complete, reason=reason,
+                          end_time_s=end_time_s, channels=_channel_info(scan), steps=steps,
+                          first_time_s=None if self.first is None else self.first / NS_PER_S,
+                          last_time_s=None if self.last is None else self.last / NS_PER_S)
+
+
+def _message_index_times(log: _LogFile, offset: int) -> array | None:
+    """The log times of a MessageIndex record at `offset` (None if there is none there)."""
+    prefix = log.read_at(offset, 9)
+    if prefix is None:
+        return None
+    opcode, length = RECORD_PREFIX.unpack(prefix)
+    if opcode != Opcode.MESSAGE_INDEX or length < 6:
+        return None
+    body = log.read_at(offset + 9, length)
+    if body is None:
+        return None
+    _, size = struct.unpack_from("<HI", body, 0)
+    entries = array("Q")
+    entries.frombytes(bytes(body[6:6 + size]))
+    return entries[0::2]
+
+
+def _indexed_summary(log: _LogFile, summary: _Summary) -> LogSummary | None:
+    """A whole log's `LogSummary` from its summary section, metadata records and two message
+    indexes (the first and last chunk of /state): no chunk is decompressed. None if the summary
+    cannot say (then the log is scanned)."""
+    if summary.statistics is None:
+        return None
+    state = [cid for cid, ch in summary.channels.items() if ch.topic == STATE_TOPIC]
+    metadata: dict[str, dict[str, str]] = {}
+    for entry in summary.metadata_indexes:
+        body = _read_record(log, entry.offset, entry.length, Opcode.METADATA, "metadata")
+        try:
+            record = Metadata.read(_stream(body))
+        except Exception as exc:
+            raise _corrupted(log.name, "metadata record", entry.offset, exc) from None
+        metadata[record.name] = record.metadata
+    if METADATA_NAME not in metadata or STATUS_NAME not in metadata:
+        return None
+    counts = dict(summary.statistics.channel_message_counts)
+    steps = sum(counts.get(cid, 0) for cid in state)
+    first = last = None
+    if steps:
+        holding = [i for i in summary.chunk_indexes if set(state) & set(i.message_index_offsets)]
+        if not holding:
+            return None
+        earliest = min(holding, key=lambda i: i.message_start_time)
+        latest = max(holding, key=lambda i: i.message_end_time)
+        times_first = [_message_index_times(log, earliest.message_index_offsets[c]) for c in state if c in earliest.message_index_offsets]
+        times_last = [_message_index_times(log, latest.message_index_offsets[c]) for c in state if c in latest.message_index_offsets]
+        if any(t is None or not len(t) for t in (*times_first, *times_last)):
+            return None
+        first = min(int(min(t)) for t in times_first if t is not None)
+        last = max(int(max(t)) for t in times_last if t is not None)
+    scan = _Scan(channels=summary.channels, schemas=summary.schemas, messages={}, counts={c: counts.get(c, 0) for c in summary.channels},
+                 metadata=metadata, truncated_at=None, has_footer=True)
+    complete, reason, end_time_s = _status_of(scan)
+    return LogSummary(path=log.name, metadata=decode_metadata_record(metadata[METADATA_NAME]), complete=complete, reason=reason,
+                      end_time_s=end_time_s, channels=_channel_info(scan), steps=steps,
+                      first_time_s=None if first is None else first / NS_PER_S, last_time_s=None if last is None else last / NS_PER_S)
+
+
+def read_log_summary(path: str | os.PathLike) -> LogSummary:
+    """What `replay --info` shows of a log, reading only its summary, metadata and index when it is
+    whole; a cut log is scanned once, chunk by chunk, in the memory of one chunk.
+
+    Raises
+    ------
+    LogError
+        If the file is not an MCAP file or is corrupted after its header.
+    """
+    name = os.fspath(path)
+    with _LogFile(path) as log:
+        summary = _read_summary(log)
+        if summary is not None:
+            found = _indexed_summary(log, summary)
+            if found is not None:
+                return found
+    span = _Span()
+    scan = _scan(path, topics=(STATE_TOPIC, METADATA_TOPIC), consumer=span)
+    steps = sum(n for cid, n in scan.counts.items() if cid in scan.channels and scan.channels[cid].topic == STATE_TOPIC)
+    return span.summary(name, scan, steps)
+
+
+class _Steps(_Span):
+    """Turns the messages of the per-step channels into blocks of aligned steps for `fold`.
+
+    Steps are the time stamps all three per-step channels have (as `read_run` keeps them); a
+    channel's messages wait until the others have caught up. `fold` gets ``{"time_s": (m,),
+    field name: (m, *shape)}`` for the `fields` asked for.
+    """
+
+    def __init__(self, name: str, fields: tuple[Field, ...], fold) -> None:
+        self.name, self.fields, self.fold = name, fields, fold
+        self.topics = tuple(REQUIRED_TOPICS)
+        self.steps = 0
+        self.restart()
+
+    def restart(self) -> None:
+        if self.steps:  # the scan starts over: so does the fold
+            self.fold(None)
+        super().restart()
+        self.pending: dict[str, tuple[np.ndarray, dict[str, np.ndarray]]] = {}
+        self.steps = 0
+
+    def take(self, collect: _Collector) -> None:
+        self.note(collect)
+        decoded: dict[str, tuple[np.ndarray, dict[str, np.ndarray]]] = {}
+        for cid, messages in collect.messages.items():
+            channel = collect.channels.get(cid)
+            if channel is None or channel.topic not in self.topics or not messages.times:
+                continue
+            if channel.message_encoding != "json":
+                raise LogError(f"{self.name}: channel {channel.topic} has message encoding {channel.message_encoding!r}, expected 'json'")
+            times = np.array(messages.times, dtype=np.int64)
+            payloads = _decode_payloads(self.name, channel.topic, messages.data)
+            del messages.times[:]
+            messages.data.clear()
+            decoded[channel.topic] = (times, self._columns(channel.topic, payloads))
+        for topic, (times, columns) in decoded.items():
+            if topic in self.pending:
+                old_times, old_columns = self.pending[topic]
+                times = np.concatenate([old_times, times])
+                columns = {k: np.concatenate([old_columns[k], v]) for k, v in columns.items()}
+            self.pending[topic] = (times, columns)
+        self._emit()
+
+    def _columns(self, topic: str, payloads: list) -> dict[str, np.ndarray]:
+        columns = {}
+        for f in self.fields:
+            if f.topic != topic:
+                continue
+            if not f.required and payloads and isinstance(payloads[0], dict) and f.key not in payloads[0]:
+                columns[f.name] = np.full((len(payloads), *f.shape), np.nan)  # a log from before the field
+                continue
+            try:
+                values = [p[f.key] for p in payloads]
+            except (KeyError, TypeError):
+                raise LogError(f"{self.name}: a {topic} message lacks the field {f.key!r}") from None
+            try:
+                columns[f.name] = np.array(values, dtype=float).reshape((len(values), *f.shape))
+            except (ValueError, TypeError):
+                raise LogError(f"{self.name}: {topic}.{f.key} does not have shape {f.shape} in every message") from None
+        return columns
+
+    def _emit(self) -> None:
+        if any(t not in self.pending for t in self.topics):
+            return
+        heads = [self.pending[t][0] for t in self.topics]
+        n = min(len(h) for h in heads)
+        if all(np.array_equal(h[:n], heads[0][:n]) for h in heads):  # deltasim's logs: the three channels in step
+            take = {t: np.arange(n) for t in self.topics}
+            kept = {t: n for t in self.topics}
+        else:  # another writer: the time stamps all three have, up to the last all have reached
+            horizon = min(int(h[-1]) for h in heads)
+            common = heads[0][heads[0] <= horizon]
+            for h in heads[1:]:
+                common = np.intersect1d(common, h[h <= horizon])
+            take = {}
+            kept = {}
+            for t, h in zip(self.topics, heads):
+                _, first = np.unique(h, return_index=True)
+                lookup = dict(zip(h[first].tolist(), first.tolist()))
+                take[t] = np.array([lookup[v] for v in common.tolist()], dtype=int)
+                kept[t] = int(np.searchsorted(h, horizon, side="right"))
+        if not len(take[self.topics[0]]):
+            return
+        block: dict[str, np.ndarray] = {TIME_FIELD: heads[0][take[self.topics[0]]].astype(float) / NS_PER_S}
+        for t in self.topics:
+            for key, column in self.pending[t][1].items():
+                block[key] = column[take[t]]
+        for t in self.topics:
+            times, columns = self.pending[t]
+            self.pending[t] = (times[kept[t]:], {k: v[kept[t]:] for k, v in columns.items()})
+        self.steps += len(block[TIME_FIELD])
+        self.fold(block)
+
+
+def fold_steps(path: str | os.PathLike, fold, fields: Iterable[str] | None = None) -> LogSummary:
+    """Call ``fold(block)`` for the steps of a log in order, a block (about a chunk's steps) at a
+    time, in memory independent of the log's length; returns the log's `LogSummary`.
+
+    ``block`` maps ``"time_s"`` (m,) and each field name asked for (`deltasim.record.FIELDS`;
+    default all) to its values, (m, *shape); a value that was non-finite when written reads as
+    NaN, as does an optional field absent from an older log. `fold` may be called again from the
+    first step if the log's index turns out not to account for every message (it then sees the
+    steps once more, after a call of ``fold(None)``: start over).
+
+    Raises
+    ------
+    LogError
+        As `read_run`.
+    """
+    name = os.fspath(path)
+    wanted = tuple(FIELDS) if fields is None else tuple(f for f in FIELDS if f.name in set(fields))
+    unknown = set(fields or ()) - {f.name for f in FIELDS}
+    if unknown:
+        raise ValueError(f"fold_steps: unknown field(s) {sorted(unknown)}")
+
+    steps = _Steps(name, wanted, fold)
+    scan = _scan(path, topics=(*REQUIRED_TOPICS, METADATA_TOPIC), consumer=steps)
+    by_topic = {ch.topic for ch in scan.channels.values()}
+    missing = [t for t in REQUIRED_TOPICS if t not in by_topic]
+    if missing:
+        raise LogError(f"{name}: missing required channel{'s' if len(missing) > 1 else ''} {', '.join(missing)}")
+    return steps.summary(name, scan, steps.steps)
