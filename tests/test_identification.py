@@ -604,18 +604,16 @@ def test_cli_notes_an_incomplete_log_on_stderr(logs, tmp_path, capsys):
 
 
 # -- refusing what cannot be identified, writing nothing non-finite ----------------------------------------
-def test_a_log_of_a_run_with_an_absurd_disturbance_is_refused_and_nothing_written(tmp_path, capsys):
-    # issue 10's case: `run --disturbance-amplitude 1e300`, then `identify` on its log
+def test_an_absurd_disturbance_is_refused_before_anything_is_written(tmp_path, capsys):
+    # issue 10's case, `run --disturbance-amplitude 1e300` then `identify` on its log, now ends at
+    # the run: the amplitude is refused with its unit and range, and no log exists to identify from
     import json
 
     trajectory = tmp_path / "short.json"
     trajectory.write_text(json.dumps({"name": "short", "waypoints_mm": [[0, 0, 360], [0, 0, 420], [60, 0, 420], [0, 60, 400]]}))
-    assert main(["run", "--traj", str(trajectory), "--condition", "disturbance", "--disturbance-amplitude", "1e9",
-                 "--disturbance-start", "1.0", "--out", str(tmp_path), "--quiet"]) == 3
-    log = tmp_path / "short_fopid_disturbance.partial.mcap"
-    capsys.readouterr()
-    out = tmp_path / "p.json"
-    assert main(["identify", str(log), "--out", str(out)]) == 2
+    assert main(["run", "--traj", str(trajectory), "--condition", "disturbance", "--disturbance-amplitude", "1e300",
+                 "--disturbance-start", "1.0", "--out", str(tmp_path / "out"), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1].startswith("deltasim: error:") and "Warning" not in " ".join(err), err
-    assert not out.exists()
+    assert err == ["deltasim: error: disturbance.amplitude_nm = 1e+300 N·m is outside [-1e+09, 1e+09] N·m: "
+                   "MuJoCo zeroes controls above 1e10 N·m"], err
+    assert not (tmp_path / "out").exists() or not list((tmp_path / "out").iterdir())

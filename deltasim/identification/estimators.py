@@ -162,8 +162,45 @@ def instrumental_variables(regressor: np.ndarray, instruments: np.ndarray, measu
     return LeastSquaresResult(theta, sigma2, sigma2 * inv @ (v.T @ v) @ inv.T)
 
 
-def poorly_excited(names: Sequence[str], relative_std_percent: np.ndarray, threshold_percent: float = POORLY_EXCITED_PERCENT) -> list[str]:
-    """Names whose relative standard deviation exceeds `threshold_percent` and ten times the smallest one."""
+def newey_west_covariance(scores: np.ndarray, groups: np.ndarray, bread: np.ndarray, parameters: int) -> np.ndarray:
+    """The estimate's covariance when its residuals are correlated in time: Newey & West's (1987)
+    heteroskedasticity- and autocorrelation-consistent sandwich ``B S Bᵀ``.
+
+    `scores` are the rows' s_t = x_t u_t (x the regressor row, or the instrument row for IV; u the
+    residual), `bread` B = (XᵀW)⁻¹. S sums, within each group (a joint of a log, its rows in time
+    order), the lag-l products Γ_l = Σ_t s_t s_(t−l)ᵀ with Bartlett weights 1 − l/(L+1) up to
+    L = ⌊4 (n_g/100)^(2/9)⌋ (Newey & West 1994), times n/(n − p). The filtered, decimated residuals
+    of a run are not white (model error is smooth, and the zero-phase filter correlates neighbouring
+    samples): the white-noise formula σ̂²(WᵀW)⁻¹ then understates the uncertainty.
+    """
+    s = np.asarray(scores, float)
+    labels = np.asarray(groups).reshape(-1)
+    meat = np.zeros((s.shape[1], s.shape[1]))
+    for g in np.unique(labels):
+        rows = s[labels == g]
+        n = rows.shape[0]
+        meat += rows.T @ rows
+        lags = int(4.0 * (n / 100.0) ** (2.0 / 9.0)) if n > 1 else 0
+        for lag in range(1, min(lags, n - 1) + 1):
+            gamma = rows[lag:].T @ rows[:-lag]
+            meat += (1.0 - lag / (lags + 1.0)) * (gamma + gamma.T)
+    n_rows = s.shape[0]
+    meat *= n_rows / max(n_rows - parameters, 1)
+    return bread @ meat @ bread.T
+
+
+MIN_EQUATIONS_PER_PARAMETER = 10
+"""Fewer equations per parameter than this and a residual variance says little about anything (its
+own relative uncertainty is √(2/dof), and neighbouring decimated samples are not independent):
+every parameter is then reported poorly excited."""
+
+
+def poorly_excited(names: Sequence[str], relative_std_percent: np.ndarray, threshold_percent: float = POORLY_EXCITED_PERCENT,
+                   equations: int | None = None) -> list[str]:
+    """Names whose relative standard deviation exceeds `threshold_percent` and ten times the smallest
+    one; every name when there are fewer than `MIN_EQUATIONS_PER_PARAMETER` `equations` per parameter."""
     rel = np.asarray(relative_std_percent, float)
+    if equations is not None and equations < MIN_EQUATIONS_PER_PARAMETER * len(names):
+        return list(names)
     best = float(np.min(rel)) if len(rel) else 0.0
     return [n for n, r in zip(names, rel) if r > threshold_percent and r > 10.0 * best]

@@ -17,7 +17,16 @@ from deltasim.dynamics import (
 from deltasim.errors import ConfigError, IdentificationError, user_file
 from deltasim.geometry import PAPER_GEOMETRY, DeltaGeometry
 from deltasim.identification.drive import DriveLog, check_same_robot, read_drive_log
-from deltasim.identification.estimators import LeastSquaresResult, batch_least_squares, group_weights, instrumental_variables, least_squares_rows, poorly_excited, recursive_least_squares
+from deltasim.identification.estimators import (
+    LeastSquaresResult,
+    batch_least_squares,
+    group_weights,
+    instrumental_variables,
+    least_squares_rows,
+    newey_west_covariance,
+    poorly_excited,
+    recursive_least_squares,
+)
 from deltasim.identification.instruments import instruments
 from deltasim.identification.model import IdentificationData, Observation, check_excitation, condition_number, identification_data, make_model, observe, resolve_filter, stack
 from deltasim.names import RENAMED_IDENTIFICATION_METHODS, DynamicModel, IdentificationMethod
@@ -85,7 +94,8 @@ class IdentificationResult:
     method: str
     parameters: ParameterSet
     standard_deviation: np.ndarray
-    """One-sigma uncertainty of each estimate from the residual variance (as if the residuals were white)."""
+    """One-sigma uncertainty of each estimate: the larger of the white-noise formula's and the
+    Newey-West one's, which allows for residuals correlated in time."""
     condition_number: float
     """Of the stacked observation matrix with columns scaled to unit norm."""
     condition_number_unscaled: float
@@ -113,7 +123,9 @@ class IdentificationResult:
 
     @property
     def poorly_excited(self) -> list[str]:
-        return poorly_excited(self.parameters.names, self.relative_standard_deviation_percent)
+        """The parameters the data barely constrain (`estimators.poorly_excited`): every one when the
+        logs give fewer than `MIN_EQUATIONS_PER_PARAMETER` equations per parameter."""
+        return poorly_excited(self.parameters.names, self.relative_standard_deviation_percent, equations=self.equations)
 
     @property
     def samples(self) -> int:
@@ -187,6 +199,27 @@ def _drive(item) -> DriveLog:
     if isinstance(item, DriveLog):
         return item
     return read_drive_log(item)
+
+
+def _standard_deviation(estimate: LeastSquaresResult, obs, weights: np.ndarray | None, instruments: np.ndarray | None,
+                        parameters: int) -> np.ndarray:
+    """One σ per parameter: the larger of the white-noise formula's and the Newey-West one's
+    (`newey_west_covariance`, over each joint's residuals in time order): never more optimistic
+    than the residuals' correlation allows."""
+    a, b = least_squares_rows(obs.regressor, obs.torque_nm, weights)
+    residual = b - a @ estimate.theta
+    if instruments is None:
+        x = a
+        bread = np.linalg.pinv(a.T @ a)
+    else:
+        x, _ = least_squares_rows(instruments, obs.torque_nm, weights)
+        try:
+            bread = np.linalg.inv(x.T @ a)
+        except np.linalg.LinAlgError:
+            bread = np.linalg.pinv(x.T @ a)
+    hac = newey_west_covariance(x * residual[:, None], obs.groups, bread, parameters)
+    white = np.diag(estimate.covariance)
+    return np.sqrt(np.maximum(np.maximum(white, np.diag(hac)), 0.0))
 
 
 def identify(
@@ -266,6 +299,8 @@ def identify(
 
     history: list[IVIteration] = []
     settled: bool | None = None
+    weights: np.ndarray | None = None
+    v = None
     if method == IdentificationMethod.LS:
         estimate = batch_least_squares(obs.regressor, obs.torque_nm)
     elif method == IdentificationMethod.RLS:
@@ -290,7 +325,7 @@ def identify(
             if not settled:
                 _log.warning("IV did not settle in %d iterations (last relative change %.2g > %.2g)", iv_iterations, history[-1].change, iv_tolerance)
     theta = estimate.theta
-    std = np.sqrt(np.maximum(np.diag(estimate.covariance), 0.0))
+    std = _standard_deviation(estimate, obs, weights, None if v is None else v.regressor, p)
     if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(std))):
         peak = float(np.max(np.abs(obs.torque_nm)))
         raise IdentificationError(f"{sources}: the {dyn.name} model's estimates are not finite (the filtered torques reach "

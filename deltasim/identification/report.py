@@ -13,7 +13,7 @@ from deltasim.dynamics import (
 )
 from deltasim.errors import DeltaSimError
 from deltasim.geometry import PAPER_GEOMETRY
-from deltasim.identification.estimators import POORLY_EXCITED_PERCENT
+from deltasim.identification.estimators import MIN_EQUATIONS_PER_PARAMETER, POORLY_EXCITED_PERCENT
 from deltasim.identification.procedure import IdentificationResult
 from deltasim.names import DynamicModel
 from deltasim.outputs import save_figure
@@ -49,7 +49,11 @@ def format_estimates(result: IdentificationResult) -> str:
         for n, v, s, r, a, t2 in zip(names, values, std, rel, authors, PAPER_TABLE2):
             lines.append(f"{n:<10} {v:12.5g} {s:10.2g} {r:7.3g}% {a:12.5g} {t2:10.3g}")
     weak = result.poorly_excited
-    if weak:
+    p = len(names)
+    if result.equations < MIN_EQUATIONS_PER_PARAMETER * p:
+        lines.append(f"poorly excited: all: {result.equations} equations for {p} parameters (at least "
+                     f"{MIN_EQUATIONS_PER_PARAMETER * p} needed for a σ to mean anything); use a longer log or several")
+    elif weak:
         lines.append(f"poorly excited (σ/|θ| > {POORLY_EXCITED_PERCENT:g} % and 10x the best): " + ", ".join(
             f"{n} ({r:.3g} %)" for n, r in zip(names, rel) if n in weak))
     else:
