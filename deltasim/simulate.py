@@ -544,10 +544,12 @@ def simulate_into(files: RunFiles, config: RunConfig, settings: Mapping[str, Any
         exc.args = (f"{exc}; partial log {files.partial_log}", *exc.args[1:])
         raise
     except KeyboardInterrupt:
-        record_failure(files, config, "interrupted", "interrupted (Ctrl-C or SIGINT)", settings)
+        if files.partial_log.exists():  # a metrics file describes a log: none without one
+            record_failure(files, config, "interrupted", "interrupted (Ctrl-C or SIGINT)", settings)
         raise
     except DeltaSimError as exc:  # e.g. the disk filled up while the log was written
-        record_failure(files, config, "failed", f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}", settings)
+        if files.partial_log.exists():  # refused before the log's first byte: nothing to describe
+            record_failure(files, config, "failed", f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}", settings)
         raise
     record_success(files, config, settings, result.results())
     return result

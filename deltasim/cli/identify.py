@@ -82,11 +82,17 @@ def handle(args: argparse.Namespace) -> ExitCode:
     from deltasim.differentiation import IdentificationFilter
     from deltasim.errors import ConfigError
     from deltasim.identification import SCALED_CONDITION_WARNING, format_estimates, format_nrmse, identify, plot_predictions, write_parameter_file
+    from deltasim.outputs import check_destination
 
     removed = [name for name in _REMOVED_OPTIONS if getattr(args, name) is not None]
     if removed:
         raise ConfigError(f"--{removed[0].replace('_', '-')} belonged to the Savitzky-Golay filter of earlier versions; the filters are now "
                           "zero-phase Butterworth low-passes chosen from the closed-loop bandwidth (--cutoff-hz, --position-cutoff-hz, --decimate)")
+    first = args.logs[0]
+    out = args.out or first.with_name(f"{first.stem}_{args.model}.json")
+    check_destination(out, what="--out")  # before the (slow) identification: never a run's log or metrics file, a link, a folder
+    if args.plot:
+        check_destination(out.with_suffix(".png"), what="--plot figure")
     filt = IdentificationFilter(cutoff_hz=args.cutoff_hz, position_cutoff_hz=args.position_cutoff_hz, decimation=args.decimate)
     result = identify(args.logs, model=args.model, method=args.method, validate=args.validate or None, filter=filt,
                       friction=args.friction, use_velocity_sensor=not args.no_velocity_sensor, forgetting=args.forgetting,
@@ -110,8 +116,6 @@ def handle(args: argparse.Namespace) -> ExitCode:
         print("warning: poorly conditioned observation matrix; the estimates are sensitive to noise and model error")
     print(format_estimates(result))
     print(format_nrmse(result))
-    first = args.logs[0]
-    out = args.out or first.with_name(f"{first.stem}_{result.model}.json")
     write_parameter_file(result, out, command=" ".join(["deltasim identify", *map(str, args.logs), *_options_of(args)]))
     print(f"parameters: {out}")
     if args.plot:

@@ -70,6 +70,10 @@ def handle(args: argparse.Namespace) -> ExitCode:
     from deltasim.errors import TuningError
 
     specs = _specs_from_args(args)
+    if args.write:
+        from deltasim.outputs import check_destination
+
+        check_destination(args.write, what="--write")  # before tuning: never a run's file, a link, the installed package
     if args.evaluate:
         all_met = True
         for gains in load_gain_sets(args.evaluate).values():

@@ -8,8 +8,8 @@ Presets (``source`` of :func:`load_gains`):
   k_d 350, λ 1.1, μ 0.88; IOPID k_p 6480, k_i 3200, k_d 160. Table 4 prints k_d = 160 although
   eq. (33) with ζ = 1, ω_n = 80 rad/s, β = 0.5 gives 160.5; the preset keeps Table 4's 160.
 * ``tuned``: this project's FOPID from :func:`deltasim.control.tuning.tune_fopid` and the IOPID
-  of eq. (33) exactly (k_d 160.5), written by ``deltasim tune --write`` to
-  ``deltasim/data/gains/tuned.json``.
+  of eq. (33) exactly (k_d 160.5), written by ``deltasim tune --write tuned.json`` and copied to
+  ``deltasim/data/gains/tuned.json`` (no command writes into the installed package itself).
 * any other string: a path to a JSON file in the same format.
 
 File format: ``{"fopid": {"kp": .., "ki": .., "kd": .., "lam": .., "mu": ..},

@@ -176,18 +176,20 @@ def write_robot_folder(description: RobotDescription, out: str | os.PathLike, re
             raise FileAccessError(f"cannot write the robot folder {out}: it holds files a robot folder does not ({', '.join(foreign[:3])}"
                                   f"{', ...' if len(foreign) > 3 else ''}); choose an empty or new folder")
     parent = out.parent
+    files = build_robot_files(description)  # compiled and checked in memory: nothing is written until it is whole
     with user_file(parent, "create the folder"):
         parent.mkdir(parents=True, exist_ok=True)
     with user_file(parent, "write into"):
         scratch = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=parent))
     try:
-        files = build_robot_files(description, scratch)
         identity_hash_ = json.loads(files[IDENTITY_FILE])["hash"]
         status = "written"
         if out.is_dir() and any(out.iterdir()):
             existing = _existing_hash(out)
             if existing == identity_hash_:
-                if all((out / n).is_file() and (out / n).read_bytes() == c for n, c in files.items()) and not _foreign_files(out):
+                with user_file(out, "read"):
+                    same = all((out / n).is_file() and (out / n).read_bytes() == c for n, c in files.items()) and not _foreign_files(out)
+                if same:
                     return WrittenRobot(out, description.name, identity_hash_, "unchanged")
                 status = "updated"
             elif not replace:
@@ -196,7 +198,7 @@ def write_robot_folder(description: RobotDescription, out: str | os.PathLike, re
                                       "choose another --out, or pass --replace to replace it")
             else:
                 status = "replaced"
-        with user_file(scratch, "write"):
+        with user_file(out, "write the robot folder"):
             for name, content in files.items():
                 (scratch / name).parent.mkdir(parents=True, exist_ok=True)
                 (scratch / name).write_bytes(content)
