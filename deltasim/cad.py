@@ -104,12 +104,18 @@ def read_mesh(source: LinkSource) -> tuple[trimesh.Trimesh, str]:
     if suffix not in MESH_SUFFIXES:
         raise GeometryError(f"{name}: a mesh must be an STL or OBJ file (.stl, .obj), got {suffix or 'no suffix'!r}")
     data = read_capped(source.path, MAX_MESH_BYTES, "mesh", GeometryError)
+    if suffix == ".stl":
+        _check_stl_size(name, data)
     try:
-        mesh = trimesh.load(io.BytesIO(data), file_type=MESH_SUFFIXES[suffix], force="mesh", process=True)
+        with interrupts_deferred():  # trimesh imports optional parsers lazily, inside `except BaseException`
+            mesh = trimesh.load(io.BytesIO(data), file_type=MESH_SUFFIXES[suffix], force="mesh", process=True)
+    except ImportError as exc:  # trimesh reached for an optional module: the file is not the format it says
+        raise GeometryError(f"{name}: cannot be read as {suffix[1:].upper()}: not a {suffix[1:].upper()} file trimesh can read "
+                            f"without the optional module {exc.name or ''}".rstrip()) from None
     except Exception as exc:  # a third-party parser: any failure means the file is not a mesh it can read
         raise GeometryError(f"{name}: cannot be read as {suffix[1:].upper()}: {exc}") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise GeometryError(f"{name}: holds no triangles")
+        raise GeometryError(f"{name}: holds no triangles (or only degenerate ones: every triangle of zero area)")
     if len(mesh.faces) > MAX_MESH_FACES:
         raise GeometryError(f"{name}: {len(mesh.faces)} triangles, more than the {MAX_MESH_FACES} a mesh may have")
     if not np.all(np.isfinite(mesh.vertices)):
@@ -118,12 +124,40 @@ def read_mesh(source: LinkSource) -> tuple[trimesh.Trimesh, str]:
     return mesh, hashlib.sha256(data).hexdigest()
 
 
+def _check_stl_size(name: str, data: bytes) -> None:
+    """A binary STL (not starting with ``solid``) must be 84 + 50 × its triangle count bytes long: a
+    file that says otherwise is cut or padded, and trimesh would fall back to its ASCII parser."""
+    import struct
+
+    if data[:5].lower() == b"solid" or len(data) < 84:
+        if len(data) < 84 and data[:5].lower() != b"solid":
+            raise GeometryError(f"{name}: {len(data)} bytes: too short for a binary STL (84-byte header) and not ASCII STL")
+        return
+    (count,) = struct.unpack_from("<I", data, 80)
+    expected = 84 + 50 * count
+    if len(data) != expected:
+        raise GeometryError(f"{name}: a binary STL whose header says {count} triangles ({expected} bytes) but the file has "
+                            f"{len(data)} bytes: it is cut or padded; export it again")
+
+
 def check_closed(mesh: trimesh.Trimesh, name: str) -> None:
     """Refuse a mesh whose volume integrals are not its mass properties: open, inconsistently
     wound or inside out."""
+    extent = float(np.max(mesh.extents)) if len(mesh.vertices) else 0.0
+    flat = int(np.sum(mesh.area_faces <= 1e-12 * max(extent, 1e-300) ** 2))
+    if flat:
+        raise GeometryError(f"{name}: {flat} of its {len(mesh.faces)} triangles are degenerate (zero area: repeated or collinear "
+                            "vertices): mass properties need a closed surface of proper triangles")
     if not mesh.is_watertight:
-        open_edges = len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1))
-        raise GeometryError(f"{name}: not watertight ({open_edges} open edges): mass properties need a closed surface")
+        _, counts = np.unique(mesh.edges_sorted, axis=0, return_counts=True)
+        open_edges, shared = int(np.sum(counts == 1)), int(np.sum(counts > 2))
+        if open_edges:
+            why = f"{open_edges} open edges"
+        elif shared:
+            why = f"{shared} edges shared by more than two triangles: not a manifold surface"
+        else:
+            why = "degenerate triangles (zero area or repeated vertices)"
+        raise GeometryError(f"{name}: not watertight ({why}): mass properties need a closed surface")
     if not mesh.is_winding_consistent:
         raise GeometryError(f"{name}: its faces are not consistently oriented: mass properties need a consistently wound surface")
     if not mesh.volume > 0:
