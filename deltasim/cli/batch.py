@@ -65,13 +65,14 @@ def handle(args: argparse.Namespace) -> ExitCode:
     from contextlib import closing
 
     from deltasim.batch import batch_configs
-    from deltasim.errors import ConfigError
-    from deltasim.executors import make_executor
+    from deltasim.executors import check_local_workers, make_executor
     from deltasim.kinematics import DeltaKinematics
     from deltasim.robot.folder import robot_folder
     from deltasim.trajectory import resolve_trajectory
 
     check_controller_args(args.ctrl, args.ctrl_args)
+    if args.scheduler is None:  # cheap checks first: the workers before any trajectory is read
+        check_local_workers(args.jobs)
     robot = robot_folder(args.robot)
     kinematics = DeltaKinematics(robot.geometry)  # named trajectories must fit this robot's workspace
     trajectories = [resolve_trajectory(t, kinematics) for t in dict.fromkeys(args.traj)]
@@ -82,8 +83,6 @@ def handle(args: argparse.Namespace) -> ExitCode:
         trajectories, args.ctrl, scenarios, seed=args.seed, gains_source=args.gains, parameters_source=model_default(args, robot),
         fopid_derivative=args.fopid_derivative, controller_args=args.ctrl_args, robot=robot,
     )
-    if args.jobs < 1:
-        raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
     output_folder(args.out)
     if args.scheduler is not None:
         from deltasim.executors import DaskExecutor
