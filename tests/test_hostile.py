@@ -225,7 +225,6 @@ def test_5_checking_a_description_writes_nowhere(tmp_path, monkeypatch, capsys):
     assert list(system_temp.iterdir()) == []
 
 
-@pytest.mark.slow(15)
 def test_5_export_fmu_stages_beside_its_output(tmp_path):
     pytest.importorskip("pythonfmu")
     system_temp = tmp_path / "system-temp"
@@ -294,7 +293,7 @@ def test_15_a_campaign_reaching_an_absurd_payload_is_refused_up_front(tiny, tmp_
     assert not (tmp_path / "c").exists()
 
 
-@pytest.mark.slow(60)
+@pytest.mark.slow(10)
 @pytest.mark.parametrize("plug, says", [("Raises", "4 run(s) failed"), ("Kills", "2 of 2 tasks did not finish")])
 def test_7_a_campaign_whose_plug_in_raises_or_kills_its_worker_is_one_line_and_status_3(tiny, tmp_path, plug, says):
     pytest.importorskip("distributed")
@@ -514,10 +513,10 @@ def test_15_a_meaningless_run_setting_is_refused_with_its_unit_and_range(tiny, t
 
 
 @pytest.mark.parametrize("field, value, says", [
-    ("rod_radius_m", 1e-9, "rod_radius_m = 1e-09 m is outside 1 mm - 10 m"),
-    ("rod_radius_m", 1e-5, "rod_radius_m = 1e-05 m is outside 1 mm - 10 m"),
+    ("rod_radius_m", 1e-9, "rod_radius_m = 1e-09 m is outside 0.001-10 m"),
+    ("rod_radius_m", 1e-5, "rod_radius_m = 1e-05 m is outside 0.001-10 m"),
     ("gear_ratio", 1e12, "gear_ratio = 1e+12 is outside 0.01-10000"),
-    ("base_height_m", 1e9, "base_height_m = 1e+09 m is outside 1 mm - 10 m"),
+    ("base_height_m", 1e9, "base_height_m = 1e+09 m is outside 0.001-10 m"),
 ])
 def test_8_15_a_meaningless_robot_is_refused_with_its_unit_and_range(tmp_path, capsys, field, value, says):
     description = tmp_path / "robot.json"
@@ -543,7 +542,6 @@ def test_12_excite_refuses_unbounded_or_unsafe_options_at_once(tmp_path, capsys,
 
 
 # -- 16. a short log does not pass for a well-excited one -----------------------------------------------------------------
-@pytest.mark.slow(15)
 def test_16_a_short_log_reports_every_parameter_poorly_excited(tmp_path, capsys):
     trajectory = tmp_path / "short08.json"
     trajectory.write_text(json.dumps({"name": "short08", "waypoints_mm": [[0, 0, 360], [0, 0, 410]], "speed_mm_s": 100, "blend_s": 0.2}))

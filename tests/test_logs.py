@@ -370,9 +370,11 @@ def test_dev_zero_and_a_sparse_gigabyte_are_refused_at_once(tmp_path):
     sparse = tmp_path / "sparse.mcap"
     with open(sparse, "wb") as f:
         f.truncate(1 << 30)  # 1 GB of zeros that take no disk space
+    says = {"/dev/zero": "not a regular file (a FIFO, device or folder); a run log is a file of known size",  # refused unopened
+            sparse: "not an MCAP file (bad magic bytes)"}
     for path in ("/dev/zero", sparse):
         code, wall_s, peak_mb, err = _replay_info(path)
-        assert code == 2 and err.strip().splitlines() == [f"deltasim: error: {path}: not an MCAP file (bad magic bytes)"], err
+        assert code == 2 and err.strip().splitlines() == [f"deltasim: error: {path}: {says[path]}"], err
         # before: /dev/zero read until the kernel stopped it (24 GB), the sparse file took 1.1 GB;
         # now the 8 magic bytes are read. Bounds: 400 MB (the interpreter, numpy, MuJoCo), 60 s (a loaded machine)
         assert peak_mb < 400 and wall_s < 60, (path, peak_mb, wall_s)

@@ -259,6 +259,7 @@ def test_viewer_mode_drives_the_model_from_the_log(monkeypatch, run_files):
         return created["viewer"]
 
     monkeypatch.setenv("DISPLAY", ":99")
+    monkeypatch.setattr("deltasim.replay.check_viewer", lambda: None)  # the fake window needs no X server
     monkeypatch.setattr(mujoco.viewer, "launch_passive", launch_passive)
     monkeypatch.setattr("time.sleep", lambda s: None)
     # a fast clock: 1/60 s of replay per frame, so 400 frames cover the 1.3 s run at 10x speed

@@ -830,11 +830,24 @@ def read_log_summary(path: str | os.PathLike) -> LogSummary:
         if summary is not None:
             found = _indexed_summary(log, summary)
             if found is not None:
+                _check_step_channels(name, summary.channels)
                 return found
     span = _Span()
     scan = _scan(path, topics=(STATE_TOPIC, METADATA_TOPIC), consumer=span)
+    _check_step_channels(name, scan.channels)
     steps = sum(n for cid, n in scan.counts.items() if cid in scan.channels and scan.channels[cid].topic == STATE_TOPIC)
     return span.summary(name, scan, steps)
+
+
+def _check_step_channels(name: str, channels: dict[int, Channel]) -> None:
+    """`LogError` (as `read_run`'s) unless the log has the per-step channels, in JSON."""
+    by_topic = {ch.topic: ch for ch in channels.values()}
+    missing = [t for t in REQUIRED_TOPICS if t not in by_topic]
+    if missing:
+        raise LogError(f"{name}: missing required channel{'s' if len(missing) > 1 else ''} {', '.join(missing)}")
+    for topic in REQUIRED_TOPICS:
+        if by_topic[topic].message_encoding != "json":
+            raise LogError(f"{name}: channel {topic} has message encoding {by_topic[topic].message_encoding!r}, expected 'json'")
 
 
 class _Steps(_Span):
@@ -954,8 +967,5 @@ def fold_steps(path: str | os.PathLike, fold, fields: Iterable[str] | None = Non
 
     steps = _Steps(name, wanted, fold)
     scan = _scan(path, topics=(*REQUIRED_TOPICS, METADATA_TOPIC), consumer=steps)
-    by_topic = {ch.topic for ch in scan.channels.values()}
-    missing = [t for t in REQUIRED_TOPICS if t not in by_topic]
-    if missing:
-        raise LogError(f"{name}: missing required channel{'s' if len(missing) > 1 else ''} {', '.join(missing)}")
+    _check_step_channels(name, scan.channels)
     return steps.summary(name, scan, steps.steps)

@@ -43,7 +43,7 @@ from mcap.records import (
     SummaryOffset,
 )
 
-from deltasim.errors import LogError
+from deltasim.errors import FileAccessError, LogError, OutputError
 from deltasim.logs.format import (
     CHANNEL_SCHEMAS,
     COMPRESSIONS,
@@ -106,11 +106,11 @@ def _open_for_writing(path: str):
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK, 0o666)
     except OSError as exc:
         if exc.errno == errno.ELOOP:
-            raise LogError(f"{path} is a symbolic link; deltasim never writes a log through a link: remove it") from None
-        raise LogError(f"cannot write the log {path}: {exc.strerror or exc}") from None
+            raise OutputError(f"{path} is a symbolic link; deltasim never writes a log through a link: remove it") from None
+        raise FileAccessError(f"cannot write the log {path}: {exc.strerror or exc}") from exc
     try:
         if not stat.S_ISREG(os.fstat(fd).st_mode):
-            raise LogError(f"{path} exists and is not a regular file; remove it or use another --out")
+            raise OutputError(f"{path} exists and is not a regular file; remove it or use another --out")
         os.set_blocking(fd, True)
         os.ftruncate(fd, 0)
         return os.fdopen(fd, "wb")

@@ -43,7 +43,7 @@ def check_plausible(fields: dict) -> None:
         raw = fields.get(name)
         for value in (raw if isinstance(raw, tuple | list) else (raw,)):
             if isinstance(value, int | float) and not isinstance(value, bool) and value > 0 and not lo <= value <= hi:
-                raise GeometryError(f"geometry: {name} = {value:g} m is outside {lo * 1e3:g} mm - {hi:g} m: is the unit right "
+                raise GeometryError(f"geometry: {name} = {value:g} m is outside {lo:g}-{hi:g} m: is the unit right "
                                     "(lengths are in metres)?")
     for name in MASS_FIELDS:
         value = fields.get(name)
@@ -53,7 +53,7 @@ def check_plausible(fields: dict) -> None:
     glo, ghi = GEAR_RATIO_RANGE
     if isinstance(ratio, int | float) and not isinstance(ratio, bool) and ratio > 0 and not glo <= ratio <= ghi:
         raise GeometryError(f"geometry: gear_ratio = {ratio:g} is outside {glo:g}-{ghi:g} (motor turns per shoulder turn; "
-                            f"the shoulder would see {ratio:g}² times the motor inertia)")
+                            "the shoulder sees its square times the motor's inertia)")
 
 
 def validate_geometry(g: DeltaGeometry) -> None:
