@@ -249,7 +249,8 @@ def test_campaign_and_batch_on_separate_scheduler_and_worker_processes(serial, d
     assert dask_processes.startswith("tcp://127.0.0.1:")
     out = tmp_path / "remote"
     assert main(["campaign", str(spec_path), "--out", str(out), "--scheduler", dask_processes, "--quiet", "--no-figures"]) == 0
-    assert f"Dask scheduler {dask_processes}, 1 worker(s)" in capsys.readouterr().err
+    assert capsys.readouterr().err == ""  # --quiet: only problems are shown
+    assert json.loads((out / MANIFEST_FILE).read_text())["sessions"][0]["workers"] == 1
     assert_same_table(pq.read_table(out / RESULTS_FILE), table)
     assert json.loads((out / MANIFEST_FILE).read_text())["sessions"][0]["engine"] == f"dask scheduler {dask_processes}"
 

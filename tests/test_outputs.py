@@ -196,8 +196,8 @@ def test_input_files_are_read_capped_with_the_cheap_limit_first(tmp_path):
     loop.symlink_to(loop)
     with pytest.raises(ConfigError, match=r"\(a symbolic link loop\)$"):
         read_capped(loop, 99, "spec", ConfigError)
-    if Path("/dev/zero").exists():  # size 0 by stat, endless by read: caught by reading at most cap + 1 bytes
-        with pytest.raises(ConfigError, match="larger than the 4096 bytes a spec may be"):
+    if Path("/dev/zero").exists():  # size 0 by stat, endless by read: a device is refused before it is opened
+        with pytest.raises(ConfigError, match=r"^spec /dev/zero is a device, not a regular file"):
             read_capped("/dev/zero", 4096, "spec", ConfigError)
 
 

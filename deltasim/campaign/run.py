@@ -411,7 +411,7 @@ def run_campaign(spec: CampaignSpec, out_dir: str | Path, executor: Executor, *,
         try:
             for result in executor.map_unordered(run_chunk, todo):
                 for name, data in result.logs.items():
-                    write_bytes(inside(out / LOGS_DIR, name), data, "write the run log")
+                    write_bytes(inside(out / LOGS_DIR, name), data, "write the run log", run_file=True)  # a run's own log
                 _write_part(parts / f"{result.key}.parquet", result.rows, schema)
                 finished.add(result.key)
                 done_runs += len(result.rows)

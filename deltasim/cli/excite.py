@@ -71,7 +71,7 @@ def handle(args: argparse.Namespace) -> ExitCode:
     from deltasim.outputs import check_destination, check_name
 
     check_name(args.name, "--name", ConfigError)  # it becomes part of the run's file names
-    check_destination(args.out, what="--out")  # before the search: never a run's log, a link or a folder
+    check_destination(args.out, what="the trajectory file")  # before the search: never a run's log, a link or a folder
     limits = ExcitationLimits(joint_speed_rad_s=math.radians(args.max_joint_speed_deg_s), torque_nm=args.max_torque_nm, margin_deg=args.margin_deg)
     parameters = load_parameters(args.model) if args.model else None
     design = design_excitation(duration_s=args.duration, seed=args.seed, limits=limits, speed_m_s=args.speed_mm_s * 1e-3, blend_s=args.blend_s,

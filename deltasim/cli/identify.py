@@ -90,7 +90,7 @@ def handle(args: argparse.Namespace) -> ExitCode:
                           "zero-phase Butterworth low-passes chosen from the closed-loop bandwidth (--cutoff-hz, --position-cutoff-hz, --decimate)")
     first = args.logs[0]
     out = args.out or first.with_name(f"{first.stem}_{args.model}.json")
-    check_destination(out, what="--out")  # before the (slow) identification: never a run's log or metrics file, a link, a folder
+    check_destination(out, what="the parameter file")  # before the (slow) identification: never a run's log or metrics file, a link, a folder
     if args.plot:
         check_destination(out.with_suffix(".png"), what="--plot figure")
     filt = IdentificationFilter(cutoff_hz=args.cutoff_hz, position_cutoff_hz=args.position_cutoff_hz, decimation=args.decimate)

@@ -73,7 +73,7 @@ def handle(args: argparse.Namespace) -> ExitCode:
     if args.write:
         from deltasim.outputs import check_destination
 
-        check_destination(args.write, what="--write")  # before tuning: never a run's file, a link, the installed package
+        check_destination(args.write, what="the gains file")  # before tuning: never a run's file, a link, the installed package
     if args.evaluate:
         all_met = True
         for gains in load_gain_sets(args.evaluate).values():

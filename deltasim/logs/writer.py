@@ -43,7 +43,7 @@ from mcap.records import (
     SummaryOffset,
 )
 
-from deltasim.errors import FileAccessError, LogError, OutputError
+from deltasim.errors import LogError, OutputError
 from deltasim.logs.format import (
     CHANNEL_SCHEMAS,
     COMPRESSIONS,
@@ -107,7 +107,7 @@ def _open_for_writing(path: str):
     except OSError as exc:
         if exc.errno == errno.ELOOP:
             raise OutputError(f"{path} is a symbolic link; deltasim never writes a log through a link: remove it") from None
-        raise FileAccessError(f"cannot write the log {path}: {exc.strerror or exc}") from exc
+        raise  # as open() would: the caller names the file (`deltasim.errors.user_file`)
     try:
         if not stat.S_ISREG(os.fstat(fd).st_mode):
             raise OutputError(f"{path} exists and is not a regular file; remove it or use another --out")
