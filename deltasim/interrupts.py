@@ -18,6 +18,7 @@ import signal
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
+from types import FrameType
 
 __all__ = ["interrupts_deferred"]
 
@@ -33,7 +34,7 @@ def interrupts_deferred() -> Iterator[None]:
     if not callable(previous):  # SIG_IGN or SIG_DFL: nothing to defer to
         yield
         return
-    seen: list[tuple[int, object]] = []
+    seen: list[tuple[int, FrameType | None]] = []
     signal.signal(signal.SIGINT, lambda signum, frame: seen.append((signum, frame)))
     try:
         yield
