@@ -33,9 +33,15 @@ Prints:
     --dask-chunk), side by side; engines started and warmed up outside the timing.
 11. with --campaign: the wall time of ``deltasim campaign examples/campaigns/throughput.toml``
     (1000 samples x 2 controllers on T1) as a process, against its physics floor.
+12. with --only-replay: reading a long log (a run of --replay-s seconds, written first): the whole
+    log in memory (`read_run`, what ``replay --info`` and ``--metrics`` did) against its summary
+    and index alone (`read_log_summary`, ``--info``) and a chunk-at-a-time pass
+    (`indexes_from_log_file`, ``--metrics``); wall time per logged step against raw mj_step, and
+    the peak resident memory of a fresh process doing each.
 
 Usage: python scripts/bench.py [--traj T1] [--ctrl fopid] [--repeat 3] [--process-repeat 5] [--batch] [--jobs 2] [--env-repeat 5] [--no-fmu]
                                [--dask] [--dask-samples 16] [--dask-chunk 4] [--dask-repeat 3] [--only-dask] [--campaign]
+                               [--only-replay] [--replay-s 120]
 """
 
 from __future__ import annotations
@@ -520,6 +526,46 @@ def print_dask_overhead(workers: int, samples: int, chunk: int, repeat: int) -> 
           f"a task here is {r['task_s']:.1f} s of work, so Dask's own cost is {100 * r['dask_task_s'] / r['task_s']:.3f} % of it")
 
 
+_REPLAY_OPERATIONS = {
+    "read_run (the whole log)": "read_run(PATH)",
+    "indexes_from_log(read_run)": "indexes_from_log(read_run(PATH))",
+    "read_log_summary (--info)": "read_log_summary(PATH)",
+    "indexes_from_log_file (--metrics)": "indexes_from_log_file(PATH)",
+}
+"""Timed after ``from deltasim.logs import read_log_summary, read_run`` and ``from deltasim.metrics import
+indexes_from_log, indexes_from_log_file`` (the imports' memory is in the peak, their time is not)."""
+
+
+def replay_section(seconds: float) -> None:
+    """Section 12: the cost of reading a long log, whole against summary-only and streamed."""
+    physics = raw_physics(0.0, 20000)
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        legs = max(2, int(seconds / 1.05))  # each 100 mm leg at 100 mm/s with its blends lasts about 1.05 s
+        corners = [[0, 0, 460], [60, 0, 460], [0, 60, 420], [0, 0, 360]]
+        trajectory = {"name": "long", "waypoints_mm": [[0, 0, 360]] + [corners[i % 4] for i in range(legs)], "speed_mm_s": 100,
+                      "blend_s": 0.2}
+        (folder / "long.json").write_text(json.dumps(trajectory))
+        started = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "deltasim.cli", "run", "--traj", str(folder / "long.json"), "--out", str(folder),
+                        "--quiet"], check=True, stdout=subprocess.DEVNULL)
+        log = folder / "long_fopid.mcap"
+        from deltasim.logs import read_log_summary
+
+        steps = len(read_log_summary(log))
+        print(f"\n12. reading a long log: {steps * 1e-3:.0f} s run ({steps} steps, {log.stat().st_size / 2**20:.0f} MiB; written in "
+              f"{time.perf_counter() - started:.0f} s); each operation in a fresh process, wall time inside it")
+        for label, code in _REPLAY_OPERATIONS.items():
+            probe = ("import resource, time\nfrom deltasim.logs import read_log_summary, read_run\n"
+                     "from deltasim.metrics import indexes_from_log, indexes_from_log_file\n"
+                     "t = time.perf_counter()\n" + code.replace("PATH", repr(str(log)))
+                     + "\nprint(time.perf_counter() - t, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)")
+            out = subprocess.run([sys.executable, "-c", probe], check=True, capture_output=True, text=True).stdout.split()
+            wall_s, rss_mb = float(out[-2]), float(out[-1])
+            print(f"   {label:36s} {wall_s:7.2f} s = {wall_s / steps / physics:6.3f}x physics per logged step, "
+                  f"peak resident memory {rss_mb:7.0f} MB")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--traj", default=TrajectoryName.T1.value)
@@ -538,7 +584,12 @@ def main() -> None:
     parser.add_argument("--dask-samples", type=int, default=16, help="samples of the section-10 campaign (x 2 controllers)")
     parser.add_argument("--dask-chunk", type=int, default=4, help="samples per task in section 10")
     parser.add_argument("--dask-repeat", type=int, default=3)
+    parser.add_argument("--only-replay", action="store_true", help="only section 12 (reading a long log)")
+    parser.add_argument("--replay-s", type=float, default=120.0, help="length of the section-12 run, s (default %(default)s)")
     args = parser.parse_args()
+    if args.only_replay:
+        replay_section(args.replay_s)
+        return
     if args.only_dask:
         print_dask_overhead(args.jobs, args.dask_samples, args.dask_chunk, args.dask_repeat)
         return
