@@ -54,9 +54,10 @@ ROD_SUFFIXES = ("a", "b")
 ROD_SIGNS = {"a": 1.0, "b": -1.0}
 
 
-def _mass_properties(mesh, mass_kg: float) -> MassProperties:
-    if not mesh.is_watertight:
-        raise GeometryError("mesh is not watertight; its volume integrals would be wrong")
+def _mass_properties(mesh, mass_kg: float, link: str = "link") -> MassProperties:
+    if not mesh.is_watertight:  # the generated shapes are closed; a CAD mesh was checked when it was read
+        raise GeometryError(f"the {link}'s mesh is not watertight (its shape's dimensions are too small or too thin to "
+                            "mesh?); its volume integrals would be wrong")
     mesh.density = mass_kg / mesh.volume
     i = mesh.moment_inertia
     x, y, z = (float(v) for v in mesh.center_mass)
@@ -117,9 +118,9 @@ def link_mass_properties(g: DeltaGeometry, meshes: dict[str, trimesh.Trimesh] | 
     """Mass properties of the moving links, from their meshes (`link_meshes` unless given), by asset name."""
     meshes = link_meshes(g) if meshes is None else meshes
     return {
-        "arm": _mass_properties(meshes["arm"], g.arm_mass_kg),
-        "rod": _mass_properties(meshes["rod"], g.rod_mass_kg),
-        "platform": _mass_properties(meshes["platform"], g.platform_mass_kg),
+        "arm": _mass_properties(meshes["arm"], g.arm_mass_kg, "arm"),
+        "rod": _mass_properties(meshes["rod"], g.rod_mass_kg, "rod"),
+        "platform": _mass_properties(meshes["platform"], g.platform_mass_kg, "platform"),
     }
 
 
