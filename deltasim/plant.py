@@ -339,6 +339,8 @@ class DeltaPlant:
         """World positions of every body (nbody, 3) as of the last step's forward pass (for /tf)."""
         self.body_xquat_view = d.xquat
         """World orientations (w, x, y, z) of every body (nbody, 4), same instant."""
+        self.warning_counts_view = d.warning.number
+        """How often MuJoCo raised each of its warnings (`mujoco.mjtWarning` order), live."""
 
     # -- actuation -------------------------------------------------------------------------------
     def step(self, torque_nm: np.ndarray) -> None:
@@ -371,10 +373,12 @@ class DeltaPlant:
         """What MuJoCo did to the simulation of its own accord, if anything, as one line: a warning
         of `SIMULATION_WARNINGS` raised since the last reset (the first in that order), else None.
         The closed loop stops there: the physics after it is not the run's any more."""
-        counts = self.data.warning
+        counts = self.warning_counts_view
+        if not counts.any():  # the usual case, in about a microsecond
+            return None
         for index, (name, what) in _SIMULATION_WARNING_INDEXES:
-            if counts[index].number > 0:
-                return f"{what} (MuJoCo warning {name}, {counts[index].number} time(s))"
+            if counts[index] > 0:
+                return f"{what} (MuJoCo warning {name}, {int(counts[index])} time(s))"
         return None
 
     def bad_acceleration_resets(self) -> int:

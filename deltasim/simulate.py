@@ -224,6 +224,7 @@ class _Recorder:
         self._violation = np.empty((n, plant.loop_violation_view.size))
         self._force = np.empty((n, plant.loop_force_view.size))
         self._loop_rows = plant.loop_rows
+        self._warned = plant.warning_counts_view.any  # MuJoCo changed the simulation by itself (`DeltaPlant.stopping_warning`)
         self._xpos_v, self._xquat_v = plant.body_xpos_view, plant.body_xquat_view
         self.body_poses = body_poses
         self._xpos_rows, self._xquat_rows, self.pose_every = body_poses.xpos_m, body_poses.xquat, body_poses.every_steps
@@ -259,13 +260,12 @@ class _Recorder:
         """
         r, v = self.record, self._violation[k]
         torque, alpha = r.torque_nm[k], r.alpha_rad[k]
-        warning = self.plant.stopping_warning()
         if (torque @ torque <= _SCREEN_TORQUE_NM2 and v @ v <= _SCREEN_CLOSURE_M2 and math.isfinite(alpha @ alpha)
-                and warning is None):
+                and not self._warned()):
             return False
         row = slice(k, k + 1)
         return first_failure(r.time_s[row], r.alpha_rad[row], r.torque_nm[row], loop_closure_from_violation(self._violation[row]) * 1e3,
-                             self.plant.physics_was_reset(), warning) is not None
+                             self.plant.physics_was_reset(), self.plant.stopping_warning()) is not None
 
     def _note_stops(self, k: int) -> None:
         """A joint at its stop: the first time, remember when and log an event."""
