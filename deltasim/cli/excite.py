@@ -69,7 +69,9 @@ def handle(args: argparse.Namespace) -> ExitCode:
     from deltasim.errors import ConfigError
     from deltasim.excitation import ExcitationLimits, design_excitation, write_trajectory
     from deltasim.outputs import check_destination, check_name
+    from deltasim.plant import route_mujoco_warnings_to_logging
 
+    route_mujoco_warnings_to_logging()  # the torque check compiles the robot: MuJoCo's text never goes to MUJOCO_LOG.TXT here
     check_name(args.name, "--name", ConfigError)  # it becomes part of the run's file names
     check_destination(args.out, what="the trajectory file")  # before the search: never a run's log, a link or a folder
     limits = ExcitationLimits(joint_speed_rad_s=math.radians(args.max_joint_speed_deg_s), torque_nm=args.max_torque_nm, margin_deg=args.margin_deg)

@@ -83,6 +83,9 @@ def handle(args: argparse.Namespace) -> ExitCode:
     from deltasim.errors import ConfigError
     from deltasim.identification import SCALED_CONDITION_WARNING, format_estimates, format_nrmse, identify, plot_predictions, write_parameter_file
     from deltasim.outputs import check_destination
+    from deltasim.plant import route_mujoco_warnings_to_logging
+
+    route_mujoco_warnings_to_logging()  # the truth column compiles the robot: MuJoCo's text never goes to MUJOCO_LOG.TXT here
 
     removed = [name for name in _REMOVED_OPTIONS if getattr(args, name) is not None]
     if removed:
