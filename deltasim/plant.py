@@ -15,6 +15,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -173,6 +174,21 @@ def route_mujoco_warnings_to_logging() -> None:
     mujoco.set_mju_user_warning(lambda message: logger.debug("MuJoCo: %s", message))
 
 
+SIMULATION_WARNINGS = {
+    "mjWARN_BADCTRL": "MuJoCo refused a motor command (not finite, or beyond its limit of 1e10) and set every control to zero",
+    "mjWARN_BADQACC": "MuJoCo reset the simulation after a bad acceleration",
+    "mjWARN_BADQPOS": "MuJoCo reset the simulation after a bad position",
+    "mjWARN_BADQVEL": "MuJoCo reset the simulation after a bad velocity",
+    "mjWARN_CNSTRFULL": "MuJoCo ran out of memory for constraints and dropped some",
+    "mjWARN_CONTACTFULL": "MuJoCo ran out of memory for contacts and dropped some",
+    "mjWARN_INERTIA": "MuJoCo found a body with an invalid inertia",
+}
+"""MuJoCo's warnings, each a change it made to the simulation by itself (zeroed controls, a reset,
+dropped constraints): none may pass silently (`DeltaPlant.stopping_warning`)."""
+_SIMULATION_WARNING_INDEXES = tuple((int(getattr(mujoco.mjtWarning, name)), (name.removeprefix("mjWARN_"), what))
+                                    for name, what in SIMULATION_WARNINGS.items())
+
+
 class DeltaPlant:
     """The simulated robot. Units: SI, paper conventions (see module docstring).
 
@@ -199,6 +215,9 @@ class DeltaPlant:
         drawn (`PlantBatch`), whose physics is the same.
     substeps
         Physics steps per `step` call (the control period is ``substeps * model timestep``).
+    model_files
+        The model folder's files by relative path (``scene.xml``, ``delta.xml``, ``assets/*.stl``),
+        compiled from memory instead of `model_dir` (a description being checked: nothing written).
     """
 
     def __init__(
@@ -212,6 +231,7 @@ class DeltaPlant:
         shoulder_coulomb_nm: float = 0.0,
         loop_sensors: bool = False,
         textures: bool = True,
+        model_files: Mapping[str, bytes] | None = None,
     ):
         if not (math.isfinite(payload_kg) and payload_kg >= 0):
             raise ConfigError(f"payload mass must be >= 0 kg, got {payload_kg!r}")
@@ -220,14 +240,19 @@ class DeltaPlant:
                 raise ConfigError(f"{name} must be >= 0, got {value!r}")
         if int(substeps) < 1:
             raise ConfigError(f"substeps must be >= 1, got {substeps!r}")
-        scene = Path(shipped_model_dir() if model_dir is None else model_dir) / "scene.xml"
-        if not scene.is_file():
-            raise ConfigError(f"model not found: {scene} (run scripts/build_model.py)")
         self.geometry = geometry
         self.kinematics = DeltaKinematics(geometry)
         self.payload_kg = float(payload_kg)
         self.substeps = int(substeps)
-        self.model = _compile(scene, payload_kg, payload_offset_m, loop_sensors, textures)
+        if model_files is not None:  # a model not written anywhere (checking a description): compiled from memory
+            if payload_kg > 0 or loop_sensors or not textures or model_dir is not None:
+                raise ValueError("model_files compiles the model as it is: no payload, loop sensors, texture stripping or model_dir")
+            self.model = mujoco.MjModel.from_xml_string(model_files["scene.xml"].decode(), assets=dict(model_files))
+        else:
+            scene = Path(shipped_model_dir() if model_dir is None else model_dir) / "scene.xml"
+            if not scene.is_file():
+                raise ConfigError(f"model not found: {scene} (run scripts/build_model.py)")
+            self.model = _compile(scene, payload_kg, payload_offset_m, loop_sensors, textures)
         m = self.model
         self._shoulder_qpos = np.array([m.jnt_qposadr[m.joint(f"shoulder{i}").id] for i in (1, 2, 3)])
         self._shoulder_dof = np.array([m.jnt_dofadr[m.joint(f"shoulder{i}").id] for i in (1, 2, 3)])
@@ -314,6 +339,8 @@ class DeltaPlant:
         """World positions of every body (nbody, 3) as of the last step's forward pass (for /tf)."""
         self.body_xquat_view = d.xquat
         """World orientations (w, x, y, z) of every body (nbody, 4), same instant."""
+        self.warning_counts_view = d.warning.number
+        """How often MuJoCo raised each of its warnings (`mujoco.mjtWarning` order), live."""
 
     # -- actuation -------------------------------------------------------------------------------
     def step(self, torque_nm: np.ndarray) -> None:
@@ -352,6 +379,18 @@ class DeltaPlant:
     def physics_was_reset(self) -> bool:
         """True once MuJoCo has reset the simulation after a bad acceleration (an instability)."""
         return self.data.warning[self._bad_qacc].number > 0
+
+    def stopping_warning(self) -> str | None:
+        """What MuJoCo did to the simulation of its own accord, if anything, as one line: a warning
+        of `SIMULATION_WARNINGS` raised since the last reset (the first in that order), else None.
+        The closed loop stops there: the physics after it is not the run's any more."""
+        counts = self.warning_counts_view
+        if not counts.any():  # the usual case, in about a microsecond
+            return None
+        for index, (name, what) in _SIMULATION_WARNING_INDEXES:
+            if counts[index] > 0:
+                return f"{what} (MuJoCo warning {name}, {int(counts[index])} time(s))"
+        return None
 
     def bad_acceleration_resets(self) -> int:
         """How many times MuJoCo has reset the simulation after a bad acceleration."""

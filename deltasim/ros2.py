@@ -91,6 +91,8 @@ MESSAGE_TYPES = {
 """topic -> ROS 2 message type of every topic in a bag."""
 SHOULDER_JOINTS = ("shoulder1", "shoulder2", "shoulder3")
 WORLD_FRAME = "world"
+BAG_PROFILE = "ros2"
+"""The MCAP profile of a ROS 2 bag (rosbag2's MCAP storage plugin)."""
 _NS_PER_S = 1_000_000_000
 _SEPARATOR = "=" * 80
 
@@ -336,9 +338,9 @@ def export_ros2(log_path: str | os.PathLike, out_path: str | os.PathLike, robot_
     folder = output_folder(out.parent if str(out.parent) else Path("."), "--out")
     counts = dict.fromkeys(MESSAGE_TYPES, 0)
     last_ns = 0
-    with publishing(folder / out.name, "write the bag") as temporary, open(temporary, "wb") as stream:
+    with publishing(folder / out.name, "write the bag", mcap_profile=BAG_PROFILE) as temporary, open(temporary, "wb") as stream:
         writer = Writer(stream, compression=CompressionType.ZSTD)
-        writer.start(profile="ros2", library="deltasim export-ros2")
+        writer.start(profile=BAG_PROFILE, library="deltasim export-ros2")
         schemas, encoders, ids = {}, {}, {}
         for type_name in sorted(set(MESSAGE_TYPES.values())):
             text = message_definition(type_name)

@@ -34,7 +34,7 @@ from deltasim.control.ctc import ComputedTorque
 from deltasim.control.gains import make_controller
 from deltasim.control.interface import PlannedController, Reference, Sensors
 from deltasim.control.plugins import load_controller, parse_controller_args
-from deltasim.errors import ConfigError, ControllerError, DeltaSimError, DivergenceError
+from deltasim.errors import ConfigError, ControllerError, ControllerRaised, DeltaSimError, DivergenceError
 from deltasim.foxglove import TF_RATE_HZ
 from deltasim.metrics import performance_indexes
 from deltasim.names import Controller, VelocitySource
@@ -262,6 +262,7 @@ class _Recorder:
         self._violation = np.empty((n, plant.loop_violation_view.size))
         self._force = np.empty((n, plant.loop_force_view.size))
         self._loop_rows = plant.loop_rows
+        self._warned = plant.warning_counts_view.any  # MuJoCo changed the simulation by itself (`DeltaPlant.stopping_warning`)
         self._xpos_v, self._xquat_v = plant.body_xpos_view, plant.body_xquat_view
         self.body_poses = body_poses
         self._xpos_rows, self._xquat_rows, self.pose_every = body_poses.xpos_m, body_poses.xquat, body_poses.every_steps
@@ -299,11 +300,11 @@ class _Recorder:
         r, v = self.record, self._violation[k]
         torque, alpha = r.torque_nm[k], r.alpha_rad[k]
         if (torque @ torque <= _SCREEN_TORQUE_NM2 and v @ v <= _SCREEN_CLOSURE_M2 and math.isfinite(alpha @ alpha)
-                and not self.plant.physics_was_reset()):
+                and not self._warned()):
             return False
         row = slice(k, k + 1)
         return first_failure(r.time_s[row], r.alpha_rad[row], r.torque_nm[row], loop_closure_from_violation(self._violation[row]) * 1e3,
-                              self.plant.physics_was_reset()) is not None
+                             self.plant.physics_was_reset(), self.plant.stopping_warning()) is not None
 
     def _note_stops(self, k: int) -> None:
         """A joint at its stop: the first time, remember when and log an event; every step, how long and how deep."""
@@ -338,7 +339,7 @@ class _Recorder:
         r.loop_closure_error_mm[sl] = loop_closure_from_violation(self._violation[sl]) * 1e3
         r.loop_force_n[sl] = loop_force_from_efc(self._force[sl])
         failure = first_failure(r.time_s[sl], r.alpha_rad[sl], r.torque_nm[sl], r.loop_closure_error_mm[sl],
-                                 self.plant.physics_was_reset())
+                                self.plant.physics_was_reset(), self.plant.stopping_warning())
         last = stop if failure is None else start + failure[0]
         if self.log is not None and last > start:
             self.log.write_block(start, last)
@@ -431,6 +432,8 @@ class _PlainController:
 
     def torque_at(self, k: int, alpha_rad: np.ndarray, alpha_dot_rad_s: np.ndarray) -> np.ndarray:
         value = self._call("torque", k, *self.records(k, alpha_rad, alpha_dot_rad_s))
+        if np.iscomplexobj(value) or any(isinstance(v, complex) for v in (value if isinstance(value, list | tuple) else ())):
+            self._fail(k, f"returned complex torques {value!r}; a torque is a real number (N·m)")
         try:
             torque = np.asarray(value, dtype=float)
         except (TypeError, ValueError):
@@ -445,13 +448,17 @@ class _PlainController:
     def _call(self, method: str, k: int, sensors: Sensors, reference: Reference):
         try:
             return getattr(self.controller, method)(sensors, reference)
-        except Exception as exc:  # the user's code
+        except KeyboardInterrupt:  # Ctrl-C is the user's, not the controller's
+            raise
+        except SystemExit as exc:  # sys.exit() in the user's code ends the run, not the process
+            self._fail(k, f"called sys.exit({exc.code!r}) in {method}()", raised=True)
+        except BaseException as exc:  # the user's code: anything it raises stops the run with one line
             self._fail(k, f"raised {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}".rstrip(": ")
-                       + f" in {method}()")
+                       + f" in {method}()", raised=True)
 
-    def _fail(self, k: int, what: str):
+    def _fail(self, k: int, what: str, raised: bool = False):
         t = float(self._t[k])
-        raise ControllerError(f"controller {self.label} {what} at step {k} (t = {t:.3f} s)", t)
+        raise (ControllerRaised if raised else ControllerError)(f"controller {self.label} {what} at step {k} (t = {t:.3f} s)", t)
 
 
 def build_controller(config: RunConfig, plant: DeltaPlant, reference: JointReference,
@@ -581,25 +588,32 @@ def simulate_into(files: RunFiles, config: RunConfig, settings: Mapping[str, Any
 
     simulate_run = simulate if runner is None else runner
     settings = config.settings(options.get("plant")) if settings is None else settings
+    files.check_destinations()  # before the first byte: no link, FIFO or folder where a file goes
     check_replaceable(files, settings)
     try:
         result = simulate_run(config, log_path=files.log, **options)
     except DivergenceError as exc:  # a ControllerError too: the type is kept, the message names the partial log
-        record_failure(files, config, "diverged", str(exc), settings)
+        record_failure(files, config, "failed" if isinstance(exc, ControllerRaised) else "diverged", str(exc), settings)
         exc.args = (f"{exc}; partial log {files.partial_log}", *exc.args[1:])
         raise
     except KeyboardInterrupt:
-        record_failure(files, config, "interrupted", "interrupted (Ctrl-C or SIGINT)", settings)
+        if files.partial_log.exists():  # a metrics file describes a log: none without one
+            record_failure(files, config, "interrupted", "interrupted (Ctrl-C or SIGINT)", settings)
         raise
     except DeltaSimError as exc:  # e.g. the disk filled up while the log was written
-        record_failure(files, config, "failed", f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}", settings)
+        if files.partial_log.exists():  # refused before the log's first byte: nothing to describe
+            record_failure(files, config, "failed", f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}", settings)
         raise
     record_success(files, config, settings, result.results())
     return result
 
 
-def first_failure(t_s, alpha, torque, closure_mm, physics_reset: bool):
-    """(index, message) of the first sample outside the envelope in a block, or None."""
+def first_failure(t_s, alpha, torque, closure_mm, physics_reset: bool, mujoco_warning: str | None = None):
+    """(index, message) of the first sample outside the envelope in a block, or None.
+
+    `mujoco_warning` is what MuJoCo did to the simulation by itself during the block
+    (`DeltaPlant.stopping_warning`): the run stops at the block's start if nothing else went
+    wrong first."""
     bad_state = ~np.all(np.isfinite(alpha), axis=1)
     peak = np.max(np.abs(torque), axis=1)
     bad_torque = ~(peak <= TORQUE_LIMIT_NM)
@@ -614,7 +628,9 @@ def first_failure(t_s, alpha, torque, closure_mm, physics_reset: bool):
     if bad_closure.any():
         i = int(np.argmax(bad_closure))
         candidates.append((i, f"physics diverged at t = {t_s[i]:.3f} s: loop-closure error {closure_mm[i]:.3g} mm exceeds {LOOP_CLOSURE_LIMIT_M * 1e3:g} mm"))
-    if physics_reset and not candidates:
+    if mujoco_warning is not None and not candidates:
+        candidates.append((0, f"{mujoco_warning} between t = {t_s[0]:.3f} and {t_s[-1]:.3f} s"))
+    elif physics_reset and not candidates:
         candidates.append((0, f"MuJoCo reset the simulation (bad acceleration) near t = {t_s[0]:.3f} s"))
     return min(candidates) if candidates else None
 

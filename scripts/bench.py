@@ -38,6 +38,11 @@ Prints:
     without and with ``--live`` (no client; a Foxglove WebSocket client in another process
     subscribed to every channel), per control step against raw mj_step measured before and after,
     alternated --live-repeat times (needs the live extra).
+14. with --only-replay: reading a long log (a run of --replay-s seconds, written first): the whole
+    log in memory (`read_run`, what ``replay --info`` and ``--metrics`` did) against its summary
+    and index alone (`read_log_summary`, ``--info``) and a chunk-at-a-time pass
+    (`indexes_from_log_file`, ``--metrics``); wall time per logged step against raw mj_step, and
+    the peak resident memory of a fresh process doing each.
 
 13. motor sizing by inverse dynamics (``deltasim torques``, `deltasim.inverse_dynamics`): the
     shoulder torques along --traj at 1 ms (MuJoCo's coefficients at knots every 20 mm of travel,
@@ -47,7 +52,7 @@ Prints:
 
 Usage: python scripts/bench.py [--traj T1] [--ctrl fopid] [--repeat 3] [--process-repeat 5] [--batch] [--jobs 2] [--env-repeat 5] [--no-fmu] [--only-fmu]
                                [--dask] [--dask-samples 16] [--dask-chunk 4] [--dask-repeat 3] [--only-dask] [--campaign]
-                               [--live] [--only-live] [--live-repeat 3] [--only-torques] [--torques-repeat 7]
+                               [--live] [--only-live] [--live-repeat 3] [--only-torques] [--torques-repeat 7] [--only-replay] [--replay-s 120]
 """
 
 from __future__ import annotations
@@ -735,6 +740,46 @@ def torques_section(traj: str, repeat: int) -> None:
           f"the analytic model's torques {min(measured['model']) * 1e3:.1f} ms")
 
 
+_REPLAY_OPERATIONS = {
+    "read_run (the whole log)": "read_run(PATH)",
+    "indexes_from_log(read_run)": "indexes_from_log(read_run(PATH))",
+    "read_log_summary (--info)": "read_log_summary(PATH)",
+    "indexes_from_log_file (--metrics)": "indexes_from_log_file(PATH)",
+}
+"""Timed after ``from deltasim.logs import read_log_summary, read_run`` and ``from deltasim.metrics import
+indexes_from_log, indexes_from_log_file`` (the imports' memory is in the peak, their time is not)."""
+
+
+def replay_section(seconds: float) -> None:
+    """Section 14: the cost of reading a long log, whole against summary-only and streamed."""
+    physics = raw_physics(0.0, 20000)
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        legs = max(2, int(seconds / 1.05))  # each 100 mm leg at 100 mm/s with its blends lasts about 1.05 s
+        corners = [[0, 0, 460], [60, 0, 460], [0, 60, 420], [0, 0, 360]]
+        trajectory = {"name": "long", "waypoints_mm": [[0, 0, 360]] + [corners[i % 4] for i in range(legs)], "speed_mm_s": 100,
+                      "blend_s": 0.2}
+        (folder / "long.json").write_text(json.dumps(trajectory))
+        started = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "deltasim.cli", "run", "--traj", str(folder / "long.json"), "--out", str(folder),
+                        "--quiet"], check=True, stdout=subprocess.DEVNULL)
+        log = folder / "long_fopid.mcap"
+        from deltasim.logs import read_log_summary
+
+        steps = len(read_log_summary(log))
+        print(f"\n14. reading a long log: {steps * 1e-3:.0f} s run ({steps} steps, {log.stat().st_size / 2**20:.0f} MiB; written in "
+              f"{time.perf_counter() - started:.0f} s); each operation in a fresh process, wall time inside it")
+        for label, code in _REPLAY_OPERATIONS.items():
+            probe = ("import resource, time\nfrom deltasim.logs import read_log_summary, read_run\n"
+                     "from deltasim.metrics import indexes_from_log, indexes_from_log_file\n"
+                     "t = time.perf_counter()\n" + code.replace("PATH", repr(str(log)))
+                     + "\nprint(time.perf_counter() - t, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)")
+            out = subprocess.run([sys.executable, "-c", probe], check=True, capture_output=True, text=True).stdout.split()
+            wall_s, rss_mb = float(out[-2]), float(out[-1])
+            print(f"   {label:36s} {wall_s:7.2f} s = {wall_s / steps / physics:6.3f}x physics per logged step, "
+                  f"peak resident memory {rss_mb:7.0f} MB")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--traj", default=TrajectoryName.T1.value)
@@ -759,6 +804,8 @@ def main() -> None:
     parser.add_argument("--live-repeat", type=int, default=3, help="alternated runs of each case in section 12")
     parser.add_argument("--only-torques", action="store_true", help="only section 13 (motor sizing by inverse dynamics)")
     parser.add_argument("--torques-repeat", type=int, default=7, help="alternated measurements in section 13 (best kept)")
+    parser.add_argument("--only-replay", action="store_true", help="only section 14 (reading a long log)")
+    parser.add_argument("--replay-s", type=float, default=120.0, help="length of the section-14 run, s (default %(default)s)")
     args = parser.parse_args()
     if args.only_live:
         live_section(args.traj, args.ctrl, max(1, args.live_repeat))
@@ -768,6 +815,9 @@ def main() -> None:
         return
     if args.only_fmu:
         fmu_section(args.traj, args.repeat)
+        return
+    if args.only_replay:
+        replay_section(args.replay_s)
         return
     if args.only_dask:
         print_dask_overhead(args.jobs, args.dask_samples, args.dask_chunk, args.dask_repeat)

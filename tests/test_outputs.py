@@ -169,7 +169,7 @@ def test_a_complete_run_is_replaced_only_by_the_same_settings(tmp_path):
     settings = RunConfig(SHORT, scenario=compose("payload")).settings()
     check_replaceable(files, settings)  # nothing there yet
     files.log.write_bytes(b"")
-    write_json(files.metrics, {"complete": True, "settings": settings})
+    write_json(files.metrics, {"complete": True, "settings": settings}, run_file=True)
     check_replaceable(files, settings)
     check_replaceable(files, {**settings, "gains_source": "elsewhere/paper.json"})  # where the gains came from: not compared
     other = RunConfig(SHORT, scenario=compose("payload").with_parameters(payload={"mass_kg": 5.0})).settings()
@@ -196,8 +196,8 @@ def test_input_files_are_read_capped_with_the_cheap_limit_first(tmp_path):
     loop.symlink_to(loop)
     with pytest.raises(ConfigError, match=r"\(a symbolic link loop\)$"):
         read_capped(loop, 99, "spec", ConfigError)
-    if Path("/dev/zero").exists():  # size 0 by stat, endless by read: caught by reading at most cap + 1 bytes
-        with pytest.raises(ConfigError, match="larger than the 4096 bytes a spec may be"):
+    if Path("/dev/zero").exists():  # size 0 by stat, endless by read: a device is refused before it is opened
+        with pytest.raises(ConfigError, match=r"^spec /dev/zero is a device, not a regular file"):
             read_capped("/dev/zero", 4096, "spec", ConfigError)
 
 

@@ -263,7 +263,7 @@ def test_viewer_mode_drives_the_model_from_the_log(monkeypatch, run_files):
         return created["viewer"]
 
     monkeypatch.setenv("DISPLAY", ":99")
-    monkeypatch.setattr("deltasim.viewer.require_display", lambda alternative="": None)
+    monkeypatch.setattr("deltasim.viewer.require_display", lambda alternative="": None)  # the fake window needs no X server
     monkeypatch.setattr("deltasim.replay.require_display", lambda alternative="": None)
     monkeypatch.setattr(mujoco.viewer, "launch_passive", launch_passive)
     monkeypatch.setattr("time.sleep", lambda s: None)

@@ -202,7 +202,7 @@ def test_a_diverged_run_exports_the_steps_its_log_holds(tmp_path):
     from deltasim.errors import DivergenceError
     from deltasim.scenarios import compose
 
-    scenario = compose("disturbance").with_parameters(disturbance={"start_s": 0.5, "amplitude_nm": 1e12})  # throws the robot apart
+    scenario = compose("disturbance").with_parameters(disturbance={"start_s": 0.5, "amplitude_nm": 1e9})  # throws the robot apart
     with pytest.raises(DivergenceError):
         simulate(RunConfig(SHORT, "iopid", scenario=scenario), log_path=tmp_path / "boom.mcap")
     partial = tmp_path / "boom.partial.mcap"

@@ -11,6 +11,7 @@ from deltasim.cli.common import (
     ExitCode,
     add_robot_argument,
     add_scenario_arguments,
+    check_controller_args,
     model_default,
     output_folder,
     path_type,
@@ -66,12 +67,14 @@ def handle(args: argparse.Namespace) -> ExitCode:
     from contextlib import closing
 
     from deltasim.batch import batch_configs
-    from deltasim.errors import ConfigError
-    from deltasim.executors import make_executor
+    from deltasim.executors import check_local_workers, make_executor
     from deltasim.kinematics import DeltaKinematics
     from deltasim.motion import resolve_motion
     from deltasim.robot.folder import robot_folder
 
+    check_controller_args(args.ctrl, args.ctrl_args)
+    if args.scheduler is None:  # cheap checks first: the workers before any trajectory is read
+        check_local_workers(args.jobs)
     robot = robot_folder(args.robot)
     kinematics = DeltaKinematics(robot.geometry)  # named trajectories must fit this robot's workspace
     trajectories = [resolve_motion(t, kinematics, allow_stops=args.allow_stops) for t in dict.fromkeys(args.traj)]
@@ -82,8 +85,6 @@ def handle(args: argparse.Namespace) -> ExitCode:
         trajectories, args.ctrl, scenarios, seed=args.seed, gains_source=args.gains, parameters_source=model_default(args, robot),
         fopid_derivative=args.fopid_derivative, controller_args=args.ctrl_args, robot=robot,
     )
-    if args.jobs < 1:
-        raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
     output_folder(args.out)
     if args.scheduler is not None:
         from deltasim.executors import DaskExecutor
@@ -100,22 +101,25 @@ def _run(args: argparse.Namespace, configs, executor) -> ExitCode:
 
     started = time.perf_counter()
     where = f" of the Dask cluster at {args.scheduler}" if getattr(args, "scheduler", None) else ""
-    print(f"deltasim batch: {len(configs)} runs on {getattr(executor, 'workers', 1)} worker process(es){where} -> {args.out}",
-          file=sys.stderr, flush=True)
+    def say(text: str) -> None:  # the batch's account of itself, which --quiet leaves out (errors are always shown)
+        if not args.quiet:
+            print(text, file=sys.stderr, flush=True)
+
+    say(f"deltasim batch: {len(configs)} runs on {getattr(executor, 'workers', 1)} worker process(es){where} -> {args.out}")
     result = run_batch(configs, args.out, executor=executor,
                        progress=None if args.quiet else progress_printer(started=started),
                        settings={"trajectories": sorted({c.trajectory.name for c in configs}),
                                  "controllers": list(dict.fromkeys(c.controller_spec.label for c in configs)),
                                  "conditions": list(dict.fromkeys(c.scenario.condition for c in configs))})
-    print(f"runs finished in {result.wall_time_s:.1f} s wall "
-          f"({sum(o.wall_time_s for o in result.outcomes):.1f} s of run time); results: {result.results_path}", file=sys.stderr)
+    say(f"runs finished in {result.wall_time_s:.1f} s wall "
+        f"({sum(o.wall_time_s for o in result.outcomes):.1f} s of run time); results: {result.results_path}")
     if not args.no_report:
         from deltasim.report import write_report
 
-        print(f"writing the report{'' if args.no_figures else ' and its figures'} into {args.out} ...", file=sys.stderr, flush=True)
+        say(f"writing the report{'' if args.no_figures else ' and its figures'} into {args.out} ...")
         report = write_report(args.out, executor=executor, figures=not args.no_figures)
-        print(f"report: {report}", file=sys.stderr)
-    print(f"total: {time.perf_counter() - started:.1f} s wall", file=sys.stderr)
+        say(f"report: {report}")
+    say(f"total: {time.perf_counter() - started:.1f} s wall")
     if result.failed:
         print(f"deltasim: {len(result.failed)} of {len(result.outcomes)} runs did not complete: "
               + "; ".join(f"{o.run_name} {o.status.value}" for o in result.failed), file=sys.stderr)

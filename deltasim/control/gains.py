@@ -8,8 +8,8 @@ Presets (``source`` of :func:`load_gains`):
   k_d 350, λ 1.1, μ 0.88; IOPID k_p 6480, k_i 3200, k_d 160. Table 4 prints k_d = 160 although
   eq. (33) with ζ = 1, ω_n = 80 rad/s, β = 0.5 gives 160.5; the preset keeps Table 4's 160.
 * ``tuned``: this project's FOPID from :func:`deltasim.control.tuning.tune_fopid` and the IOPID
-  of eq. (33) exactly (k_d 160.5), written by ``deltasim tune --write`` to
-  ``deltasim/data/gains/tuned.json``.
+  of eq. (33) exactly (k_d 160.5), written by ``deltasim tune --write tuned.json`` and copied to
+  ``deltasim/data/gains/tuned.json`` (no command writes into the installed package itself).
 * any other string: a path to a JSON file in the same format.
 
 File format: ``{"fopid": {"kp": .., "ki": .., "kd": .., "lam": .., "mu": ..},
@@ -81,7 +81,11 @@ def _gains_from_dict(controller: str, entry: Any, origin: str) -> Gains:
     if bad:
         raise ConfigError(f"{origin}: '{controller}' gain(s) {', '.join(bad)} must be numbers, got "
                           + ", ".join(f"{f}={entry[f]!r}" for f in bad))
-    return cls(**{f: float(entry[f]) for f in fields})
+    gains = cls(**{f: float(entry[f]) for f in fields})
+    if gains.kp == gains.ki == gains.kd == 0.0:
+        raise ConfigError(f"{origin}: '{controller}' gains kp, ki and kd are all zero: the loop would have no feedback at all "
+                          "(the computed torque alone, open loop); give kp > 0")
+    return gains
 
 
 def load_gains_file(path: str | Path) -> dict[str, Gains]:

@@ -44,7 +44,7 @@ from deltasim.fmu.native import CompiledSlave, compiled_slave, compiled_win64_sl
 from deltasim.fmu.variables import MODEL_IDENTIFIER, UNITS, VARIABLES
 from deltasim.geometry import PAPER_GEOMETRY, DeltaGeometry
 from deltasim.names import VelocitySource
-from deltasim.outputs import publishing
+from deltasim.outputs import check_destination, publishing
 from deltasim.scenarios import Scenario
 
 __all__ = ["CONFIG_FILE", "CONTROLLER_SIDE", "PLANT_EFFECTS", "ExportedFmu", "export_fmu", "plant_side", "stage_resources"]
@@ -288,7 +288,13 @@ def export_fmu(out: str | os.PathLike, scenario: Scenario = Scenario(), robot_di
     slave = slave or compiled_slave()
     windows = compiled_win64_slave(win64_mujoco) if win64_mujoco is not None else None
     requirements = platform_requirements([slave.slave, slave.mujoco])
-    with tempfile.TemporaryDirectory(prefix="deltasim-fmu-") as scratch:
+    check_destination(out, what="--out")
+    with user_file(out.parent, "write the FMU into"):
+        out.parent.mkdir(parents=True, exist_ok=True)
+    # Staged beside the FMU (hidden), never in the system temp folder: nothing outside the folder
+    # the user named, and what a killed export leaves is next to its output.
+    with user_file(out.parent, "write the FMU into"), \
+            tempfile.TemporaryDirectory(prefix=f".{out.stem}.", suffix=".tmp-stage", dir=out.parent) as scratch:
         stage = Path(scratch)
         manifest = stage_resources(stage, scenario, robot_dir, plant_effects_only)
         import mujoco
@@ -308,8 +314,6 @@ def export_fmu(out: str | os.PathLike, scenario: Scenario = Scenario(), robot_di
             (f"resources/{MANIFEST_FILE}", (json.dumps(manifest.to_dict(), indent=2) + "\n").encode()),
             *((f"resources/{MODEL_FOLDER}/{name}", model / name) for name in sorted(manifest.files)),
         ]
-        with user_file(out.parent, "write the FMU into"):
-            out.parent.mkdir(parents=True, exist_ok=True)
         with publishing(out, "write the FMU") as partial:
             _write_archive(partial, entries)
     return ExportedFmu(out, manifest, out.stat().st_size, guid, requirements)

@@ -43,7 +43,7 @@ from mcap.records import (
     SummaryOffset,
 )
 
-from deltasim.errors import LogError
+from deltasim.errors import LogError, OutputError
 from deltasim.logs.format import (
     CHANNEL_SCHEMAS,
     COMPRESSIONS,
@@ -89,10 +89,14 @@ _MESSAGE_HEADER = struct.Struct("<BQHIQQ")  # opcode, record length, channel, se
 
 
 def _is_empty(path: str | os.PathLike) -> bool:
+    """True for an empty regular file (not through a link)."""
+    import stat
+
     try:
-        return os.stat(path).st_size == 0
+        info = os.lstat(path)
     except OSError:
         return False
+    return stat.S_ISREG(info.st_mode) and info.st_size == 0
 
 
 @lru_cache(maxsize=1)
@@ -101,6 +105,29 @@ def _library_identifier() -> str:
         return f"deltasim/{version('deltasim')} mcap-python/{version('mcap')}"
     except PackageNotFoundError:  # an uninstalled checkout
         return "deltasim"
+
+
+def _open_for_writing(path: str):
+    """The partial log opened for writing, truncated; never through a symbolic link, never a FIFO or
+    device (`LogError` then, before the first byte)."""
+    import errno
+    import stat
+
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK, 0o666)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise OutputError(f"{path} is a symbolic link; deltasim never writes a log through a link: remove it") from None
+        raise  # as open() would: the caller names the file (`deltasim.errors.user_file`)
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise OutputError(f"{path} exists and is not a regular file; remove it or use another --out")
+        os.set_blocking(fd, True)
+        os.ftruncate(fd, 0)
+        return os.fdopen(fd, "wb")
+    except BaseException:
+        os.close(fd)
+        raise
 
 
 class RunLogWriter:
@@ -194,7 +221,7 @@ class RunLogWriter:
 
         opened = False
         try:
-            self._stream = open(self.partial_path, "wb")
+            self._stream = _open_for_writing(self.partial_path)
             opened = True
             self._stream.write(MCAP_MAGIC)
             self._write_record(Header(profile="", library=_library_identifier()))

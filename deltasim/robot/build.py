@@ -73,12 +73,13 @@ def _identity(description: RobotDescription, links: dict[str, MassProperties], l
     return identity
 
 
-def build_robot_files(description: RobotDescription, scratch: str | os.PathLike) -> dict[str, bytes]:
+def build_robot_files(description: RobotDescription, scratch: str | os.PathLike | None = None) -> dict[str, bytes]:
     """Every file of the robot folder by relative path, deterministic for a description.
 
-    The model files are written into `scratch` first, compiled by MuJoCo and balanced statically
-    there (the README's holding torque is MuJoCo's, and a model that does not compile or close its
-    loops fails here rather than at run time).
+    The model files are compiled by MuJoCo and balanced statically (the README's holding torque is
+    MuJoCo's, and a model that does not compile or close its loops fails here rather than at run
+    time): from `scratch`, where they are written first, or from memory (`scratch` None: nothing
+    is written anywhere).
     """
     from deltasim import modelgen
     from deltasim.plant import DeltaPlant
@@ -96,11 +97,14 @@ def build_robot_files(description: RobotDescription, scratch: str | os.PathLike)
                                   tuple(modelgen.as_written(v) for v in p.inertia_kgm2))  # type: ignore[arg-type]
              for kind, p in resolved.inertials.items()}
     lumped = lumped_parameters_from(g, links)
-    scratch = Path(scratch)
-    for name, content in files.items():
-        (scratch / name).parent.mkdir(parents=True, exist_ok=True)
-        (scratch / name).write_bytes(content)
-    plant = DeltaPlant(g, model_dir=scratch)
+    if scratch is None:
+        plant = DeltaPlant(g, model_files=files)
+    else:
+        folder = Path(scratch)
+        for name, content in files.items():
+            (folder / name).parent.mkdir(parents=True, exist_ok=True)
+            (folder / name).write_bytes(content)
+        plant = DeltaPlant(g, model_dir=folder)
     home = np.array(g.home_position_m)
     tau = plant.holding_torque_nm(home)
     closure = plant.loop_closure_error_m()
@@ -174,18 +178,20 @@ def write_robot_folder(description: RobotDescription, out: str | os.PathLike, re
             raise FileAccessError(f"cannot write the robot folder {out}: it holds files a robot folder does not ({', '.join(foreign[:3])}"
                                   f"{', ...' if len(foreign) > 3 else ''}); choose an empty or new folder")
     parent = out.parent
+    files = build_robot_files(description)  # compiled and checked in memory: nothing is written until it is whole
     with user_file(parent, "create the folder"):
         parent.mkdir(parents=True, exist_ok=True)
     with user_file(parent, "write into"):
         scratch = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=parent))
     try:
-        files = build_robot_files(description, scratch)
         identity_hash_ = json.loads(files[IDENTITY_FILE])["hash"]
         status = "written"
         if out.is_dir() and any(out.iterdir()):
             existing = _existing_hash(out)
             if existing == identity_hash_:
-                if all((out / n).is_file() and (out / n).read_bytes() == c for n, c in files.items()) and not _foreign_files(out):
+                with user_file(out, "read"):
+                    same = all((out / n).is_file() and (out / n).read_bytes() == c for n, c in files.items()) and not _foreign_files(out)
+                if same:
                     return WrittenRobot(out, description.name, identity_hash_, "unchanged")
                 status = "updated"
             elif not replace:
@@ -194,7 +200,7 @@ def write_robot_folder(description: RobotDescription, out: str | os.PathLike, re
                                       "choose another --out, or pass --replace to replace it")
             else:
                 status = "replaced"
-        with user_file(scratch, "write"):
+        with user_file(out, "write the robot folder"):
             for name, content in files.items():
                 (scratch / name).parent.mkdir(parents=True, exist_ok=True)
                 (scratch / name).write_bytes(content)
