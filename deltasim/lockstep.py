@@ -22,11 +22,14 @@ import numpy as np
 
 from deltasim.control.ctc import planned_state
 from deltasim.control.gains import load_gains, make_controller
+from deltasim.control.pid import LinearOuterLoop
+from deltasim.effects import ModelMismatch
 from deltasim.errors import ConfigError, DeltaSimError, DivergenceError
 from deltasim.geometry import DeltaGeometry
 from deltasim.metrics import performance_indexes_from_sums, square_sums
 from deltasim.names import Controller, VelocitySource
 from deltasim.plant import PlantBatch, platform_largest_tilt_deg, platform_position_from_pose
+from deltasim.scenarios import Scenario
 from deltasim.simulate import (
     BLOCK_STEPS,
     LOOP_CLOSURE_LIMIT_M,
@@ -40,7 +43,7 @@ from deltasim.simulate import (
 )
 from deltasim.trajectory import joint_reference
 
-__all__ = ["RunSummary", "run_single", "run_summaries", "summarize"]
+__all__ = ["BatchActuators", "BatchComputedTorque", "BatchSensors", "RunSummary", "run_single", "run_summaries", "summarize"]
 
 
 class RunStatus:
@@ -116,6 +119,124 @@ def run_summaries(configs: Sequence[RunConfig], threads: int = 1) -> list[RunSum
         return [RunSummary(status=RunStatus.FAILED, reason=reason) for _ in configs]
 
 
+class BatchSensors:
+    """The sensor effects of B runs, each with its own scenario, as `deltasim.simulate` applies
+    them to one: noise (its rows given per step), then the encoder's quantisation, and the
+    velocity either sensed (plus its noise) or the backward difference of the measured angles.
+    `set_run` gives a run its scenario (at a new episode)."""
+
+    def __init__(self, runs: int, dt_s: float):
+        self.runs, self.dt_s = runs, dt_s
+        self._count_rad = np.zeros(runs)
+        self._difference = np.zeros(runs, dtype=bool)
+        self._refresh()
+
+    def set_run(self, r: int, scenario: Scenario) -> None:
+        self._count_rad[r] = scenario.quantisation.step_rad if scenario.quantisation is not None else 0.0
+        self._difference[r] = scenario.velocity_source == VelocitySource.DIFFERENCE
+        self._refresh()
+
+    def _refresh(self) -> None:
+        self.quantised = np.flatnonzero(self._count_rad > 0)
+        self.count_rad = self._count_rad[self.quantised][:, None]
+        self.any_difference = bool(np.any(self._difference))
+
+    def measure(self, alpha: np.ndarray, alpha_dot: np.ndarray, noise: np.ndarray | None, velocity_noise: np.ndarray | None,
+                previous: np.ndarray, first: bool | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(measured angles, measured velocities), (B, 3) each, of the true ones; `previous`: the
+        last step's measured angles; `first`: True (or per run) at a run's first sample, which
+        has no previous measurement (its velocity is the sensor's)."""
+        measured = alpha + noise if noise is not None else alpha.copy()
+        if self.quantised.size:
+            q = self.quantised
+            measured[q] = np.round(measured[q] / self.count_rad) * self.count_rad
+        measured_dot = alpha_dot + velocity_noise if velocity_noise is not None else alpha_dot.copy()
+        if self.any_difference and first is not True:
+            d = self._difference if first is False else self._difference & ~first
+            measured_dot[d] = (measured[d] - previous[d]) * (1.0 / self.dt_s)
+        return measured, measured_dot
+
+
+class BatchActuators:
+    """The actuator effects of B runs, as `deltasim.simulate` applies them to one: delay (a ring
+    of the last `max_delay` + 1 commands), rate limit against the previous applied torque, then
+    saturation. `set_run` gives a run its scenario (at a new episode)."""
+
+    def __init__(self, runs: int, dt_s: float, max_delay: int):
+        self.runs, self.dt_s = runs, dt_s
+        self.delay = np.zeros(runs, dtype=int)
+        self.torque_max = np.full((runs, 1), math.inf)
+        self.rate_max = np.full((runs, 1), math.inf)
+        self.ring = np.zeros((max_delay + 1, runs, 3))
+        self._runs = np.arange(runs)
+        self._refresh()
+
+    def set_run(self, r: int, scenario: Scenario) -> None:
+        delay = scenario.delay.steps if scenario.delay is not None else 0
+        if delay >= len(self.ring):
+            raise ConfigError(f"delay.steps {delay} is beyond the {len(self.ring) - 1} steps this batch was made for")
+        self.delay[r] = delay
+        limits = scenario.limits
+        self.torque_max[r] = limits.torque_max_nm if limits is not None else math.inf
+        self.rate_max[r] = limits.rate_max_nm_s * self.dt_s if limits is not None else math.inf
+        self._refresh()
+
+    def _refresh(self) -> None:
+        self.rate_limited, self.saturated = bool(np.any(np.isfinite(self.rate_max))), bool(np.any(np.isfinite(self.torque_max)))
+        self.shaped = bool(np.any(self.delay)) or self.rate_limited or self.saturated  # (clipping at ±inf is the identity)
+
+    def apply(self, k: int | np.ndarray, commanded: np.ndarray, previous: np.ndarray) -> np.ndarray:
+        """The torques the motors apply, (B, 3), at step `k` (one for all runs, or each run's) from
+        this step's commands and the previous applied torques."""
+        if not self.shaped:
+            return commanded
+        ring, runs = self.ring, self._runs
+        ring[k % len(ring), runs] = commanded
+        applied = ring[np.maximum(k - self.delay, 0) % len(ring), runs]
+        if self.rate_limited:
+            if isinstance(k, np.ndarray):
+                limited = np.clip(applied, previous - self.rate_max, previous + self.rate_max)
+                applied = np.where((k > 0)[:, None], limited, applied)
+            elif k:
+                applied = np.clip(applied, previous - self.rate_max, previous + self.rate_max)
+        return np.clip(applied, -self.torque_max, self.torque_max) if self.saturated else applied
+
+
+class BatchComputedTorque:
+    """Computed torque (eq. 25) for B runs: one outer loop over 3·B channels and the model's
+    terms along each run's plan, τ = s_I·I·a + s_g·(R_k sin(α + φ_k) + offset_k), with each run's
+    model-mismatch scales s_I, s_g (`ModelMismatch`; the terms are linear in the parameters
+    other than the inertia, so scaling them is scaling the parameters, to round-off)."""
+
+    def __init__(self, outer_loop: LinearOuterLoop, inertia: np.ndarray, runs: int):
+        self.outer_loop, self.runs = outer_loop, runs
+        self.inertia = np.asarray(inertia, dtype=float)
+        self.inertia_b = np.ones((runs, 1)) * self.inertia
+        self.gravity_b = np.ones((runs, 1))
+        self._feedforward = np.empty((runs, 3))  # this step's q̈_d for every run (rad/s²), filled per step
+
+    def set_mismatch(self, r: int, mismatch: ModelMismatch | None) -> None:
+        inertia_scale, gravity_scale = (mismatch.inertia_scale, mismatch.gravity_scale) if mismatch is not None else (1.0, 1.0)
+        self.inertia_b[r] = inertia_scale * self.inertia
+        self.gravity_b[r] = gravity_scale
+
+    def reset_runs(self, runs: np.ndarray) -> None:
+        """Clear the outer loop's filters and integrators of `runs` (a new episode)."""
+        self.outer_loop.reset_channels((3 * np.asarray(runs)[:, None] + np.arange(3)).ravel())
+
+    def torque(self, measured: np.ndarray, measured_dot: np.ndarray, alpha_ref: np.ndarray, alpha_dot_ref: np.ndarray,
+               alpha_ddot_ref: np.ndarray, amplitude: np.ndarray, phase: np.ndarray, offset: np.ndarray | None) -> np.ndarray:
+        """Torques (B, 3) from the measurements and this step's reference and terms ((3,) shared or (B, 3))."""
+        b = self.runs
+        self._feedforward[:] = alpha_ddot_ref
+        accel = self.outer_loop.acceleration((measured - alpha_ref).ravel(), (measured_dot - alpha_dot_ref).ravel(),
+                                             self._feedforward.ravel()).reshape(b, 3)
+        torque = self.inertia_b * accel + self.gravity_b * (amplitude * np.sin(measured + phase))
+        if offset is not None:
+            torque += self.gravity_b * offset
+        return torque
+
+
 class _Lockstep:
     """B runs of one trajectory and built-in controller advanced together, one control step at a
     time: sensors, computed torque (the outer loop as one bank of 3·B channels), actuators and
@@ -147,19 +268,14 @@ class _Lockstep:
         gains = load_gains(first.controller, first.gains_source)
         parameters = ctc_parameters(first, self._base)
         options = {"derivative_input": first.fopid_derivative} if first.controller == Controller.FOPID else {}
-        self.outer_loop = make_controller(first.controller, gains, dt_s=self.dt, n_joints=3 * self.b, **options)
+        outer_loop = make_controller(first.controller, gains, dt_s=self.dt, n_joints=3 * self.b, **options)
         model = parameters.dynamic_model(self.geometry)
         terms = model.ctc_terms(parameters.values, planned_state(self.reference))
-        self.inertia = terms.inertia
-        self._feedforward = np.empty((self.b, 3))  # this step's q̈_d for every run (rad/s²), filled per step
+        self.ctc = BatchComputedTorque(outer_loop, terms.inertia, self.b)
+        for r, c in enumerate(self.configs):
+            self.ctc.set_mismatch(r, c.scenario.mismatch)
         self.amplitude, self.phase = np.hypot(terms.sin_coef, terms.cos_coef), np.arctan2(terms.cos_coef, terms.sin_coef)
         self.offset = terms.offset if np.any(terms.offset) else None
-        # Model mismatch: inertia and every other parameter scaled (ParameterSet.scaled); the
-        # terms are linear in the other parameters, so R_k and the offset scale with them.
-        scales = [(c.scenario.mismatch.inertia_scale, c.scenario.mismatch.gravity_scale) if c.scenario.mismatch else (1.0, 1.0)
-                  for c in self.configs]
-        self.inertia_b = np.array([s[0] for s in scales])[:, None] * self.inertia
-        self.gravity_b = np.array([s[1] for s in scales])[:, None]
 
     def _setup_effects(self, configs: list[RunConfig]) -> None:
         n, b = self.n, self.b
@@ -175,65 +291,39 @@ class _Lockstep:
             if np.any(velocity):
                 self.velocity_noise = np.zeros((n, b, 3)) if self.velocity_noise is None else self.velocity_noise
                 self.velocity_noise[:, r] = velocity
-        counts = [s.quantisation.step_rad if s.quantisation is not None else 0.0 for s in scenarios]
-        self.quantised = np.flatnonzero(np.array(counts) > 0)
-        self.count_rad = np.array(counts)[self.quantised][:, None]
-        self.difference = np.array([s.velocity_source == VelocitySource.DIFFERENCE for s in scenarios])
-        self.any_difference = bool(np.any(self.difference))
+        self.sensors = BatchSensors(b, self.dt)
         self.disturbance = None  # (steps, B, 1): the same torque on every joint of a run
         for r, s in enumerate(scenarios):
+            self.sensors.set_run(r, s)
             if s.disturbance is not None and np.any(torque := s.disturbance_nm(self.reference.t_s)[:, 0]):
                 self.disturbance = np.zeros((n, b, 1)) if self.disturbance is None else self.disturbance
                 self.disturbance[:, r, 0] = torque
-        self.delay = np.array([s.delay.steps if s.delay is not None else 0 for s in scenarios])
-        if np.any(self.delay >= n):
-            raise ConfigError(f"delay.steps {int(self.delay.max())} is not shorter than the run ({n} control steps)")
-        self.torque_max = np.array([s.limits.torque_max_nm if s.limits is not None else math.inf for s in scenarios])[:, None]
-        self.rate_max = np.array([s.limits.rate_max_nm_s * self.dt if s.limits is not None else math.inf for s in scenarios])[:, None]
-        self.rate_limited, self.saturated = bool(np.any(np.isfinite(self.rate_max))), bool(np.any(np.isfinite(self.torque_max)))
-        self.shaped = bool(np.any(self.delay)) or self.rate_limited or self.saturated  # (clipping at ±inf is the identity)
-        self._runs = np.arange(b)
-        self.corrupted = self.noise is not None or self.velocity_noise is not None or self.quantised.size > 0 or self.any_difference
-        self.ring = np.zeros((int(self.delay.max()) + 1, b, 3))
+        delays = [s.delay.steps if s.delay is not None else 0 for s in scenarios]
+        if max(delays) >= n:
+            raise ConfigError(f"delay.steps {max(delays)} is not shorter than the run ({n} control steps)")
+        self.actuators = BatchActuators(b, self.dt, max(delays))
+        for r, s in enumerate(scenarios):
+            self.actuators.set_run(r, s)
 
     # -- one step of every run ---------------------------------------------------------------------
     def _measure(self, k: int, alpha: np.ndarray, alpha_dot: np.ndarray, previous: np.ndarray):
-        measured = alpha + self.noise[k] if self.noise is not None else alpha.copy()
-        if self.quantised.size:
-            q = self.quantised
-            measured[q] = np.round(measured[q] / self.count_rad) * self.count_rad
-        measured_dot = alpha_dot + self.velocity_noise[k] if self.velocity_noise is not None else alpha_dot.copy()
-        if k and self.any_difference:
-            d = self.difference
-            measured_dot[d] = (measured[d] - previous[d]) * (1.0 / self.dt)
-        return measured, measured_dot
+        return self.sensors.measure(alpha, alpha_dot, self.noise[k] if self.noise is not None else None,
+                                    self.velocity_noise[k] if self.velocity_noise is not None else None, previous, k == 0)
 
     def _torque(self, k: int, measured: np.ndarray, measured_dot: np.ndarray) -> np.ndarray:
         r = self.reference
-        self._feedforward[:] = r.alpha_ddot_rad_s2[k]
-        accel = self.outer_loop.acceleration((measured - r.alpha_rad[k]).ravel(), (measured_dot - r.alpha_dot_rad_s[k]).ravel(),
-                                             self._feedforward.ravel()).reshape(self.b, 3)
-        torque = self.inertia_b * accel + self.gravity_b * (self.amplitude[k] * np.sin(measured + self.phase[k]))
-        if self.offset is not None:
-            torque += self.gravity_b * self.offset[k]
-        return torque
+        return self.ctc.torque(measured, measured_dot, r.alpha_rad[k], r.alpha_dot_rad_s[k], r.alpha_ddot_rad_s2[k], self.amplitude[k],
+                               self.phase[k], self.offset[k] if self.offset is not None else None)
 
     def _apply(self, k: int, commanded: np.ndarray, previous: np.ndarray) -> np.ndarray:
-        if not self.shaped:
-            return commanded
-        ring = self.ring
-        ring[k % len(ring)] = commanded
-        applied = ring[np.maximum(k - self.delay, 0) % len(ring), self._runs]
-        if k and self.rate_limited:
-            applied = np.clip(applied, previous - self.rate_max, previous + self.rate_max)
-        return np.clip(applied, -self.torque_max, self.torque_max) if self.saturated else applied
+        return self.actuators.apply(k, commanded, previous)
 
     # -- the run ---------------------------------------------------------------------------------
     def run(self) -> list[RunSummary]:
         n, b = self.n, self.b
         plants, base = self.plants, self._base
         plants.reset(self.reference.position_m[0])
-        self.outer_loop.reset()
+        self.ctc.outer_loop.reset()
         acc = _Accumulator(b, base.model.jnt_range, base.model, self.geometry)
         block = _Block(BLOCK_STEPS, b, plants.nq, plants.n_loop_sensors)
         previous_measured = self._measure(0, plants.alpha, plants.alpha_dot, plants.alpha)[0]

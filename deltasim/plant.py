@@ -194,6 +194,10 @@ class DeltaPlant:
         drawn (`PlantBatch`), whose physics is the same.
     substeps
         Physics steps per `step` call (the control period is ``substeps * model timestep``).
+    model
+        A model built by `variant_model` for these arguments (payload, friction, sensors,
+        textures), used instead of compiling the scene: a plant per episode at the cost of a
+        model copy (about 1 ms) instead of a compilation (about 30 ms).
     """
 
     def __init__(
@@ -207,6 +211,7 @@ class DeltaPlant:
         shoulder_coulomb_nm: float = 0.0,
         loop_sensors: bool = False,
         textures: bool = True,
+        model: mujoco.MjModel | None = None,
     ):
         if not (math.isfinite(payload_kg) and payload_kg >= 0):
             raise ConfigError(f"payload mass must be >= 0 kg, got {payload_kg!r}")
@@ -222,12 +227,13 @@ class DeltaPlant:
         self.kinematics = DeltaKinematics(geometry)
         self.payload_kg = float(payload_kg)
         self.substeps = int(substeps)
-        self.model = _compile(scene, payload_kg, payload_offset_m, loop_sensors, textures)
+        self.model = _compile(scene, payload_kg, payload_offset_m, loop_sensors, textures) if model is None else model
         m = self.model
         self._shoulder_qpos = np.array([m.jnt_qposadr[m.joint(f"shoulder{i}").id] for i in (1, 2, 3)])
         self._shoulder_dof = np.array([m.jnt_dofadr[m.joint(f"shoulder{i}").id] for i in (1, 2, 3)])
-        m.dof_damping[self._shoulder_dof] += shoulder_viscous_nms
-        m.dof_frictionloss[self._shoulder_dof] += shoulder_coulomb_nm
+        if model is None:  # a model from `variant_model` has its friction already
+            m.dof_damping[self._shoulder_dof] += shoulder_viscous_nms
+            m.dof_frictionloss[self._shoulder_dof] += shoulder_coulomb_nm
         self.data = mujoco.MjData(self.model)
         free = m.joint("platform")
         self._platform_qpos = int(m.jnt_qposadr[free.id])
@@ -441,6 +447,25 @@ class PlantVariant:
     shoulder_coulomb_nm: float = 0.0
 
 
+def variant_model(base: DeltaPlant, variant: PlantVariant, payload_template: DeltaPlant | None = None) -> mujoco.MjModel:
+    """The model of `base`'s robot changed by `variant`, without compiling: `base`'s own model when
+    the variant changes nothing, a copy with the shoulders' friction added, or with a payload
+    `payload_variant` of `payload_template` (a plant of the same robot and flags built with a
+    payload). `base` must carry neither payload nor friction of its own."""
+    if variant.payload_kg > 0:
+        if payload_template is None:
+            raise ValueError("variant_model: a variant with a payload needs a payload_template")
+        model = payload_variant(payload_template, variant.payload_kg, variant.payload_offset_m)
+    elif variant.shoulder_viscous_nms or variant.shoulder_coulomb_nm:
+        model = copy.copy(base.model)
+    else:
+        return base.model
+    dofs = base.shoulder_dofs  # a payload is a body without joints: the same dofs
+    model.dof_damping[dofs] += variant.shoulder_viscous_nms
+    model.dof_frictionloss[dofs] += variant.shoulder_coulomb_nm
+    return model
+
+
 class PlantBatch:
     """B plants of one robot stepped together, one control step at a time: one threaded
     `mujoco.rollout` call per model layout (with or without a payload body) and step.
@@ -473,6 +498,7 @@ class PlantBatch:
         base, m = self.base, self.base.model
         self._models, self._layouts = self._models_of(geometry, model_dir, variants)
         threads = max(0, int(threads))
+        self._threads = threads
         self._rollout = rollout.Rollout(nthread=threads if threads > 1 else 0)
         self._datas = {layout: [mujoco.MjData(self._models[idx[0]]) for _ in range(max(1, threads))]
                        for layout, idx in self._layouts.items()}
@@ -502,36 +528,69 @@ class PlantBatch:
 
     def _models_of(self, geometry: DeltaGeometry, model_dir: str | Path | None, variants: list[PlantVariant]):
         """A MuJoCo model per run (shared where the variants are equal) and the runs of each layout."""
-        template: DeltaPlant | None = None
-        models: list[mujoco.MjModel] = []
-        cache: dict[PlantVariant, mujoco.MjModel] = {}
-        dofs = self.base.shoulder_dofs  # a payload is a body without joints: the same dofs
-        for v in variants:
-            if v not in cache:
-                if v.payload_kg > 0:
-                    if template is None:
-                        template = DeltaPlant(geometry, model_dir=model_dir, payload_kg=1.0, loop_sensors=True, textures=False)
-                    model = payload_variant(template, v.payload_kg, v.payload_offset_m)
-                elif v.shoulder_viscous_nms or v.shoulder_coulomb_nm:
-                    model = copy.copy(self.base.model)
-                else:
-                    model = self.base.model
-                model.dof_damping[dofs] += v.shoulder_viscous_nms
-                model.dof_frictionloss[dofs] += v.shoulder_coulomb_nm
-                cache[v] = model
-            models.append(cache[v])
+        self._geometry, self._model_dir = geometry, model_dir
+        self._template: DeltaPlant | None = None
+        self._cache: dict[PlantVariant, mujoco.MjModel] = {}
+        models = [self._model_of(v) for v in variants]
+        self._variants = list(variants)
+        return models, self._layouts_of(self._variants)
+
+    def _model_of(self, variant: PlantVariant) -> mujoco.MjModel:
+        if variant not in self._cache:
+            if variant.payload_kg > 0 and self._template is None:
+                self._template = DeltaPlant(self._geometry, model_dir=self._model_dir, payload_kg=1.0, loop_sensors=True, textures=False)
+            self._cache[variant] = variant_model(self.base, variant, self._template)
+        return self._cache[variant]
+
+    @staticmethod
+    def _layouts_of(variants: list[PlantVariant]) -> dict[bool, np.ndarray]:
         layouts: dict[bool, list[int]] = {}
         for i, v in enumerate(variants):
             layouts.setdefault(v.payload_kg > 0, []).append(i)
-        return models, {k: np.array(idx) for k, idx in layouts.items()}
+        return {k: np.array(idx) for k, idx in layouts.items()}
 
-    def reset(self, position_m: np.ndarray) -> None:
-        """Every run at rest at platform position p (Σ, m) with every loop closed, no warm start."""
+    def set_variants(self, runs: list[int], variants: list[PlantVariant]) -> None:
+        """Give `runs` other plants (a payload, friction: a new episode's scenario), between steps.
+
+        Models are made as at construction (shared between equal variants; a model no run uses any
+        more is dropped), and the runs regrouped by layout; their states are left as they are
+        (`reset_runs` next)."""
+        changed = False
+        for r, v in zip(runs, variants):
+            if v != self._variants[r]:
+                self._variants[r], self._models[r] = v, self._model_of(v)
+                changed = True
+        if not changed:
+            return
+        used = set(self._variants)
+        self._cache = {v: m for v, m in self._cache.items() if v in used}
+        layouts = self._layouts_of(self._variants)
+        m = self.base.model
+        for layout, idx in layouts.items():
+            if layout not in self._datas:
+                self._datas[layout] = [mujoco.MjData(self._models[idx[0]]) for _ in range(max(1, self._threads))]
+            self._layout_out[layout] = np.empty((len(idx), 1, self.state.shape[1]))
+            self._layout_sensors[layout] = np.empty((len(idx), 1, m.nsensordata))
+        self._layouts = layouts
+        self._layout_models = {layout: [self._models[i] for i in idx] for layout, idx in layouts.items()}
+
+    def start_state(self, position_m: np.ndarray) -> np.ndarray:
+        """The full physics state of a run at rest at platform position p (Σ, m), every loop closed."""
         base = self.base
         base.reset(position_m)
         start = np.empty(self.state.shape[1])
         mujoco.mj_getState(base.model, base.data, start, self._spec)
-        self.state[:] = start
+        return start
+
+    def reset_runs(self, runs: np.ndarray, states: np.ndarray) -> None:
+        """Put `runs` in `states` (rows of `start_state`), with no warm start, between steps."""
+        self.state[runs] = states
+        self._warmstart[runs] = 0.0
+        self.time_ok[runs] = True
+
+    def reset(self, position_m: np.ndarray) -> None:
+        """Every run at rest at platform position p (Σ, m) with every loop closed, no warm start."""
+        self.state[:] = self.start_state(position_m)
         self._warmstart[:] = 0.0
         self._steps = 0
         self.time_ok[:] = True
@@ -571,5 +630,6 @@ class PlantBatch:
         np.subtract(out[:, 0, self._qvel], state[:, self._qvel], out=warmstart)
         warmstart *= 1.0 / self.dt_s
         self._steps += 1
-        self.time_ok = np.abs(out[:, 0, 0] - self._steps * self.dt_s) < 0.5 * self.dt_s
+        # MuJoCo restarts a run's clock when it resets the run: its time did not advance by dt.
+        self.time_ok = np.abs(out[:, 0, 0] - state[:, 0] - self.dt_s) < 0.5 * self.dt_s
         self.state, self._out = out[:, 0, :], state[:, None, :]  # ping-pong: the next step reads this one's output

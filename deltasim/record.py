@@ -142,10 +142,16 @@ class StepRecord:
         return self._arrays[name]
 
     def __getattr__(self, name: str) -> np.ndarray:
+        if name.startswith("_"):  # not a field: copy and pickle look for hooks before `_arrays` exists
+            raise AttributeError(name)
         try:
             return self._arrays[name]
         except KeyError:
             raise AttributeError(f"StepRecord has no field {name!r}") from None
+
+    def __reduce__(self) -> tuple:
+        """Pickled and copied as its arrays (a shared-memory record comes back in ordinary memory)."""
+        return (StepRecord, ({name: np.asarray(a) for name, a in self._arrays.items()},))
 
     def __setattr__(self, name: str, value: object) -> None:
         raise AttributeError("StepRecord fields are arrays: assign into them, not to them")

@@ -322,6 +322,11 @@ class StateSpaceBank:
         for buffer in self._buffers:
             buffer[:] = 0.0
 
+    def reset_channels(self, channels: np.ndarray) -> None:
+        """Zero the state of some channels (the others go on)."""
+        for buffer in self._buffers:
+            buffer[:, channels] = 0.0
+
     def step(self, *inputs: np.ndarray) -> np.ndarray:
         """Advance one sample with the m input vectors (each shape (n_channels,)) → output row.
 

@@ -36,6 +36,10 @@ class LinearOuterLoop:
         """Clear all filter and integrator states (start of a run)."""
         self._bank.reset()
 
+    def reset_channels(self, channels: np.ndarray) -> None:
+        """Clear the filter and integrator states of some channels (one run of many restarting)."""
+        self._bank.reset_channels(channels)
+
     def acceleration(
         self, error_rad: np.ndarray, error_rate_rad_s: np.ndarray, alpha_ddot_ref_rad_s2: np.ndarray
     ) -> np.ndarray:
