@@ -208,9 +208,9 @@ class BatchComputedTorque:
     model-mismatch scales s_I, s_g (`ModelMismatch`; the terms are linear in the parameters
     other than the inertia, so scaling them is scaling the parameters, to round-off)."""
 
-    def __init__(self, outer_loop: LinearOuterLoop, inertia: np.ndarray, runs: int):
+    def __init__(self, outer_loop: LinearOuterLoop, inertia: float | np.ndarray, runs: int):
         self.outer_loop, self.runs = outer_loop, runs
-        self.inertia = np.asarray(inertia, dtype=float)
+        self.inertia = inertia
         self.inertia_b = np.ones((runs, 1)) * self.inertia
         self.gravity_b = np.ones((runs, 1))
         self._feedforward = np.empty((runs, 3))  # this step's q̈_d for every run (rad/s²), filled per step
