@@ -37,7 +37,8 @@ from deltasim.scenarios import Scenario
 if TYPE_CHECKING:
     from deltasim.campaign.spec import CampaignSpec
 
-__all__ = ["DISTRIBUTIONS", "Distribution", "Sample", "draw_samples", "parse_distribution", "sample_scenario", "sample_seed_sequence"]
+__all__ = ["DISTRIBUTIONS", "Distribution", "Sample", "draw_samples", "parse_distribution", "sample_scenario", "sample_seed_sequence",
+           "stream_generator", "stream_run_seed", "stream_uniform"]
 
 DISTRIBUTIONS: dict[str, str] = {
     "uniform": "[low, high]",
@@ -204,6 +205,22 @@ def _stream_uniform(sequence: np.random.SeedSequence, key: str) -> float:
 def _run_seed(sequence: np.random.SeedSequence) -> int:
     child = np.random.SeedSequence(sequence.entropy, spawn_key=(*sequence.spawn_key, zlib.crc32(SEED_STREAM.encode())))
     return int(child.generate_state(1, np.uint64)[0] >> np.uint64(1))
+
+
+def stream_uniform(sequence: np.random.SeedSequence, key: str) -> float:
+    """The uniform number in (0, 1) of stream `key` of a sample's (or an episode's) sequence: the
+    number a campaign sample draws that parameter from."""
+    return _stream_uniform(sequence, key)
+
+
+def stream_generator(sequence: np.random.SeedSequence, key: str) -> np.random.Generator:
+    """A generator of the stream `key` of a sequence (for draws that take many numbers)."""
+    return np.random.default_rng(np.random.SeedSequence(sequence.entropy, spawn_key=(*sequence.spawn_key, zlib.crc32(key.encode()))))
+
+
+def stream_run_seed(sequence: np.random.SeedSequence) -> int:
+    """The run seed (sensor noise) of a sequence, as a campaign sample's `Sample.seed`."""
+    return _run_seed(sequence)
 
 
 def sample_scenario(base: Scenario, values: dict[str, Any], name: str | None = None) -> Scenario:
