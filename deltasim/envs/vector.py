@@ -49,7 +49,7 @@ from deltasim.geometry import PAPER_GEOMETRY
 from deltasim.lockstep import BatchActuators, BatchComputedTorque, BatchSensors
 from deltasim.metrics import performance_indexes_from_sums
 from deltasim.names import Controller
-from deltasim.plant import PlantBatch, PlantVariant, platform_position_from_pose
+from deltasim.plant import PlantBatch, PlantVariant
 from deltasim.simulate import CONTROL_PERIOD_S, LOOP_CLOSURE_LIMIT_M, TORQUE_LIMIT_NM, RunConfig, ctc_parameters, first_failure, plant_variant
 from deltasim.trajectory import TrajectorySpec, joint_reference
 
@@ -163,9 +163,12 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
         balls = [m.joint(f"rod{i}{s}_ball").id for i in (1, 2, 3) for s in "ab"]
         self._shoulder_low, self._shoulder_high = m.jnt_range[shoulders, 0], m.jnt_range[shoulders, 1]
         self._ball_cos2 = np.square(np.cos(m.jnt_range[balls, 1] / 2.0))
-        self._ball_quat = np.array([int(m.jnt_qposadr[j]) for j in balls])[:, None] + np.arange(4)
+        self._ball_quat = (np.array([int(m.jnt_qposadr[j]) for j in balls])[:, None] + np.arange(4)).ravel()
         self._joint_names = [f"shoulder{i}" for i in (1, 2, 3)] + [m.joint(j).name for j in balls]
-        self._platform = slice(int(m.jnt_qposadr[m.joint("platform").id]), int(m.jnt_qposadr[m.joint("platform").id]) + 7)
+        platform = int(m.jnt_qposadr[m.joint("platform").id])
+        self._platform = slice(platform, platform + 3)
+        # Σ from MuJoCo's world (`deltasim.geometry.world_to_base`): (x, −y, h − z), as a multiply-add.
+        self._base_sign, self._base_offset = np.array([1.0, -1.0, -1.0]), np.array([0.0, 0.0, base.geometry.base_height_m])
 
     # -- copies: the options and the seeding, not the models ----------------------------------------
     def __getstate__(self) -> dict[str, Any]:
@@ -446,7 +449,7 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
         """(N, 9) True where a shoulder (α outside its range) or a ball joint (beyond its cone) is at
         its stop in state k; None when none is."""
         shoulders = (alpha < self._shoulder_low) | (alpha > self._shoulder_high)
-        q = qpos[:, self._ball_quat]  # (N, 6, 4)
+        q = qpos.take(self._ball_quat, axis=1).reshape(len(qpos), -1, 4)  # (N, 6, 4)
         balls = np.square(q[..., 0]) < self._ball_cos2 * np.einsum("...i,...i", q, q)
         if not (shoulders.any() or balls.any()):
             return None
@@ -455,7 +458,7 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
     def _add_sums(self, counted: np.ndarray, rows: np.ndarray, alpha: np.ndarray, alpha_dot: np.ndarray, applied: np.ndarray,
                   qpos: np.ndarray) -> None:
         w = counted[:, None]
-        position_mm = platform_position_from_pose(PAPER_GEOMETRY, qpos[:, self._platform]) * 1e3
+        position_mm = (qpos[:, self._platform] * self._base_sign + self._base_offset) * 1e3
         joint = np.degrees(rows[:, 1:4] - alpha)
         joint *= joint
         rate = np.degrees(rows[:, 4:7] - alpha_dot)
