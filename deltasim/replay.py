@@ -224,12 +224,14 @@ def default_camera(plant) -> mujoco.MjvCamera:
 def offscreen_renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Renderer:
     from mujoco.rendering.classic import gl_context
 
-    if not has_display():
+    backend = os.environ.get("MUJOCO_GL", "").lower()
+    if not has_display() and backend not in ("egl", "osmesa"):
         from mujoco.egl import GLContext as EGLContext
 
         if getattr(gl_context, "GLContext", None) is not EGLContext:
             # mujoco was imported (by another deltasim module) before MUJOCO_GL could be set,
-            # and chose a windowed backend that cannot work without a display.
+            # and chose a windowed backend that cannot work without a display. A headless
+            # backend the user chose (egl, osmesa) is MuJoCo's already: it is left alone.
             gl_context.GLContext = EGLContext
     model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), width)
     model.vis.global_.offheight = max(int(model.vis.global_.offheight), height)
@@ -238,7 +240,7 @@ def offscreen_renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco
     except Exception as exc:  # GL context errors come in many types
         raise ConfigError(f"offscreen rendering is not available ({type(exc).__name__}: "
                           f"{str(exc).strip().splitlines()[0] if str(exc).strip() else 'no detail'}); "
-                          f"try MUJOCO_GL=egl") from None
+                          f"try MUJOCO_GL=egl or MUJOCO_GL=osmesa (Debian: libosmesa6)") from None
     # Mesa's software renderer spends two thirds of a frame on shadows and the floor's reflection.
     renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
     renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0

@@ -1,7 +1,11 @@
-"""The Gymnasium environment `deltasim/DeltaTracking-v0`: Gymnasium's own checker, the built-in FOPID
-driven through the environment's actions against ``deltasim run``, seeding, random trajectories
-against the kinematics and the stops, the reward against the run's record, termination in the
-loop's words, rendering, and one-line errors for bad options.
+"""The Gymnasium environment `deltasim/DeltaTracking-v0`: Gymnasium's and SB3's checkers, the built-in
+FOPID driven through the environment's actions against ``deltasim run``, seeding, episodes,
+random trajectories against the kinematics and the stops, the reward against the run's record,
+termination in the loop's words, rendering with EGL and OSMesa, and one-line errors for bad options.
+
+``RUN`` options make an episode what ``deltasim run`` runs (the trajectory from its start, torques
+in N·m, float64 observations: the exact floats the loop's controller sees); the defaults are
+the learning ones (segments, normalised actions, float32).
 
 Skipped (with the reason) where Gymnasium is not installed; ``make test`` installs it (the
 ``rl`` extra), so CI runs them, including the check that deltasim works without it (in a
@@ -12,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 import warnings
@@ -65,10 +70,7 @@ from deltasim.plant import DeltaPlant  # noqa: E402
 from deltasim.simulate import RunConfig, simulate  # noqa: E402
 from deltasim.trajectory import joint_reference, named_trajectory, validate  # noqa: E402
 
-CHECKER_WARNINGS = ("minimum value is -infinity", "maximum value is infinity", "symmetric and normalized space")
-"""What check_env may say, and why it is so: the observation is unbounded (velocities have no
-bound, and measured angles under noise have none either), and actions are torques in N·m, not
-[-1, 1] (`gymnasium.wrappers.RescaleAction` gives that)."""
+RUN = dict(episode_start="start", normalize_action=False, dtype="float64")
 
 
 def outer_loop(controller: str):
@@ -109,8 +111,33 @@ def test_registered_with_gymnasium():
     env = gym.make("deltasim.envs:" + ENV_ID, trajectory="T2")  # the module:id form imports deltasim.envs itself
     assert isinstance(env.unwrapped, DeltaTrackingEnv)
     obs, info = env.reset(seed=0)
-    assert obs.shape == (25,) and info["trajectory"] == "T2"
+    assert obs.shape == (25,) and obs.dtype == np.float32 and info["trajectory"].startswith("T2")
+    assert env.spec.max_episode_steps == 3000 and env.spec.order_enforce and not env.spec.disable_env_checker
+    timed = gym.wrappers.TimeAwareObservation(env)  # refuses an env without max_episode_steps
+    assert timed.observation_space.shape == (26,)
     env.close()
+
+
+def test_episodes_are_segments_cut_at_max_episode_steps():
+    """Default episodes: from a waypoint drawn per episode, at rest there, 3 s at most (the FOPID tracking)."""
+    env = gym.make(ENV_ID, trajectory="T1", action="residual")
+    starts, lengths = set(), []
+    for seed in range(12):
+        obs, info = env.reset(seed=seed)
+        w = env.unwrapped.episode.start_waypoint
+        starts.add(w)
+        spec = env.unwrapped.episode.trajectory
+        np.testing.assert_array_equal(spec.waypoints_array_m, named_trajectory("T1").waypoints_array_m[w:])
+        np.testing.assert_array_equal(obs[3:6], 0.0)  # at rest
+        steps = 0
+        while True:
+            *_, terminated, truncated, _ = env.step(np.zeros(3, dtype=np.float32))
+            steps += 1
+            if terminated or truncated:
+                break
+        assert truncated and not terminated and steps == min(3000, info["steps"])
+        lengths.append(steps)
+    assert len(starts) >= 4 and max(lengths) == 3000 and min(lengths) < 3000  # T1's last segment is 1.6 s
 
 
 @pytest.mark.parametrize("action", ["torque", "residual"])
@@ -121,16 +148,26 @@ def test_passes_gymnasiums_env_checker(action):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         check_env(env)
-    unexplained = [str(w.message) for w in caught if not any(known in str(w.message) for known in CHECKER_WARNINGS)]
-    assert unexplained == []
+    assert [str(w.message) for w in caught] == []
     env.close()
+
+
+@pytest.mark.parametrize("action", ["torque", "residual"])
+def test_passes_stable_baselines3s_env_checker(action):
+    sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker",
+                                      reason="Stable-Baselines3 is not installed (the learn extra: pip install torch==2.13.0 'deltasim[learn]')")
+    env = gym.make(ENV_ID, trajectory="random", scenario="noise", action=action)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        sb3_checker.check_env(env, warn=True)
+    assert [str(w.message) for w in caught] == []
 
 
 # -- the built-in FOPID through the environment's actions --------------------------------------------
 def test_fopid_through_the_actions_reproduces_deltasim_run(tmp_path):
     """T1, nominal: the FOPID's computed torque (plain controller interface), fed only from each
     observation, as the environment's torque actions; against the indexes `deltasim run` writes."""
-    env = DeltaTrackingEnv(trajectory="T1")
+    env = DeltaTrackingEnv(trajectory="T1", **RUN)
     ctc = ComputedTorque(outer_loop("fopid"), load_parameters("authors"), PAPER_GEOMETRY)
     ctc.reset()
     rewards, info, terminated, truncated = drive(env, lambda obs, k: ctc.torque(*observation_records(obs)), seed=0)
@@ -154,11 +191,11 @@ def planned_policy(env, controller: str):
 
 @pytest.mark.parametrize(("trajectory", "controller", "condition", "seed"), [("T2", "fopid", "noise", 3), ("T3", "iopid", "payload", 0)])
 def test_builtin_controllers_through_the_actions_reproduce_deltasim_run(tmp_path, trajectory, controller, condition, seed):
-    env = DeltaTrackingEnv(trajectory=trajectory, scenario=condition)
+    env = DeltaTrackingEnv(trajectory=trajectory, scenario=condition, **RUN)
     _, info, terminated, truncated = drive(env, planned_policy(env, controller), seed)
     assert truncated and not terminated
     assert np.max(np.abs(env.loop.record.torque_nm)) < env.action_space.high[0]  # the action box never clipped
-    argv = ["--traj", trajectory, "--ctrl", controller, "--condition", condition, "--seed", str(seed)]
+    argv = ["--traj", trajectory, "--ctrl", controller, "--condition", condition, "--seed", str(env.config.seed)]
     assert_same_indexes(info["indexes"], run_indexes(tmp_path, argv))
 
 
@@ -169,13 +206,13 @@ def test_builtin_controllers_through_the_actions_reproduce_deltasim_run(tmp_path
 def test_composed_scenarios_through_the_actions_reproduce_the_loop(scenario, seed):
     """Against `simulate` with the RunConfig `deltasim run` builds (its CLI stops on composed
     scenarios of T1-T3 after the run, looking for paper columns that do not exist)."""
-    env = DeltaTrackingEnv(trajectory="T2", scenario=scenario)
+    env = DeltaTrackingEnv(trajectory="T2", scenario=scenario, **RUN)
     _, info, terminated, truncated = drive(env, planned_policy(env, "fopid"), seed)
     assert truncated and not terminated
     from deltasim.scenarios import resolve_scenario
 
     composed = resolve_scenario(None, scenario) if scenario.endswith(".json") else resolve_scenario(scenario)
-    expected = simulate(RunConfig(named_trajectory("T2"), "fopid", scenario=composed, seed=seed))
+    expected = simulate(RunConfig(named_trajectory("T2"), "fopid", scenario=composed, seed=env.config.seed))
     assert_same_indexes(info["indexes"], expected.indexes)
     # Under worn_drive's 20 N·m saturation the FOPID winds up and commands up to 189 N·m, which the
     # action box clips to 50 N·m; the drive applies ±20 N·m either way, so the applied torques match.
@@ -248,7 +285,7 @@ def test_an_unreachable_region_is_one_line():
 
 # -- observation, reward, termination ----------------------------------------------------------------
 def test_observation_holds_the_measurement_and_the_reference():
-    env = DeltaTrackingEnv(trajectory="T1", scenario="noise")
+    env = DeltaTrackingEnv(trajectory="T1", scenario="noise", **RUN)
     obs, _ = env.reset(seed=2)
     for _ in range(250):
         obs, *_ = env.step(np.array([1.9, 1.9, 1.9]))
@@ -268,7 +305,7 @@ def test_observation_holds_the_measurement_and_the_reference():
 def test_reward_is_the_weighted_error_of_the_next_state():
     """r_k against the loop's record (rows k+1: the true state in degrees) and its torque row k;
     with w_τ = 0 the episode's mean cost is eq. (46)'s N_total² to within one sample."""
-    env = DeltaTrackingEnv(trajectory="T2", action="residual", torque_weight=0.0, velocity_weight=1.0)
+    env = DeltaTrackingEnv(trajectory="T2", action="residual", torque_weight=0.0, velocity_weight=1.0, **RUN)
     rewards, info, _, truncated = drive(env, lambda obs, k: np.zeros(3), seed=0)
     assert truncated
     r = env.loop.record
@@ -279,7 +316,7 @@ def test_reward_is_the_weighted_error_of_the_next_state():
     n_total = info["indexes"]["global_tracking_norm"]["all"]
     assert -rewards.mean() == pytest.approx(n_total**2, rel=1e-3)
 
-    weighted = DeltaTrackingEnv(trajectory="T2", action="residual", joint_weight=2.0, velocity_weight=0.5, torque_weight=0.01)
+    weighted = DeltaTrackingEnv(trajectory="T2", action="residual", joint_weight=2.0, velocity_weight=0.5, torque_weight=0.01, **RUN)
     weighted.reset(seed=0)
     for _ in range(200):
         _, reward, *_ = weighted.step(np.zeros(3))
@@ -295,13 +332,14 @@ def test_divergence_terminates_in_the_loops_words(tmp_path):
     gains.write_text(json.dumps({"iopid": {"kp": 6480.0, "ki": 3200.0, "kd": 16000.0}}))
     with pytest.raises(DivergenceError) as run:
         simulate(RunConfig(named_trajectory("T2"), "iopid", gains_source=str(gains)))
-    env = DeltaTrackingEnv(trajectory="T2", action="residual", controller="iopid", gains=str(gains))
+    env = DeltaTrackingEnv(trajectory="T2", action="residual", controller="iopid", gains=str(gains), **RUN)
     rewards, info, terminated, truncated = drive(env, lambda obs, k: np.zeros(3), seed=0)
     assert terminated and not truncated
     assert info["termination"] == str(run.value) and "runaway torque" in info["termination"]
     assert len(rewards) - 1 == round(run.value.time_s / 1e-3)  # the step whose torque ran away
-    steps_left = len(env.loop.reference) - len(rewards)
-    assert rewards[-1] <= -env.max_step_cost * steps_left  # failing never scores above finishing
+    # Bounded: the step's capped cost and the penalty, which exceeds every discounted future of capped costs (γ <= 0.99).
+    assert -env.max_step_cost - env.termination_penalty <= rewards[-1] <= -env.termination_penalty
+    assert env.termination_penalty == 100 * env.max_step_cost >= env.max_step_cost * 0.99 / (1 - 0.99)
     with pytest.raises(gym.error.ResetNeeded):
         env.step(np.zeros(3))
 
@@ -312,17 +350,17 @@ def test_torques_that_open_the_loops_terminate_as_the_loop_stops():
     constant = f"{Path(__file__).parent / 'plugins' / 'controllers.py'}:Constant"
     with pytest.raises(DivergenceError) as run:
         simulate(RunConfig(named_trajectory("T1"), constant, controller_args=json.dumps({"torque_nm": [-50.0, -50.0, -50.0]})))
-    env = DeltaTrackingEnv(trajectory="T1")
+    env = DeltaTrackingEnv(trajectory="T1", **RUN)
     _, info, terminated, _ = drive(env, lambda obs, k: np.full(3, -50.0), seed=0)
     assert terminated and info["termination"] == str(run.value) and "loop-closure error" in info["termination"]
 
 
 def test_a_mechanical_stop_and_a_non_finite_action_terminate():
-    env = DeltaTrackingEnv(trajectory="T1")
+    env = DeltaTrackingEnv(trajectory="T1", **RUN)
     rewards, info, terminated, _ = drive(env, lambda obs, k: np.full(3, 5.0), seed=0)  # lifts every arm
     assert terminated and "mechanical stop" in info["termination"] and info["mechanical_stops"]
     assert len(rewards) < 1000
-    env = DeltaTrackingEnv(trajectory="T1", terminate_at_stop=False)  # goes on, the joint held by its stop
+    env = DeltaTrackingEnv(trajectory="T1", terminate_at_stop=False, **RUN)  # goes on, the joint held by its stop
     env.reset(seed=0)
     for _ in range(1000):
         *_, terminated, _, info = env.step(np.full(3, 5.0))
@@ -333,21 +371,44 @@ def test_a_mechanical_stop_and_a_non_finite_action_terminate():
     env.step(np.zeros(3))
     obs, reward, terminated, truncated, info = env.step(np.array([0.0, math.nan, 0.0]))
     assert terminated and not truncated and "not finite" in info["termination"]
-    assert reward <= -env.max_step_cost * (len(env.loop.reference) - 1)
+    assert reward == -env.max_step_cost - env.termination_penalty
     assert np.all(np.isfinite(obs)) and env.loop.recorder.steps == 1
 
 
 def test_actions_are_clipped_to_the_box():
-    env = DeltaTrackingEnv(trajectory="T1", action_limit_nm=5.0)
+    env = DeltaTrackingEnv(trajectory="T1", action_limit_nm=5.0, **RUN)
     env.reset(seed=0)
     env.step(np.array([100.0, -100.0, 2.0]))
     np.testing.assert_array_equal(env.loop.record.torque_nm[0], [5.0, -5.0, 2.0])
+    normalised = DeltaTrackingEnv(trajectory="T1", action_limit_nm=5.0)  # [-1, 1] scaled to ±5 N·m
+    assert normalised.action_space == gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+    normalised.reset(seed=0)
+    normalised.step(np.array([1.0, -0.5, 2.0], dtype=np.float32))
+    np.testing.assert_array_equal(normalised.loop.record.torque_nm[0], [5.0, -2.5, 5.0])
+
+
+def test_observations_stay_in_their_finite_bounds():
+    """float32 spaces with finite bounds; a diverging run's observation is clipped there and finite."""
+    env = DeltaTrackingEnv(trajectory="T1", normalize_action=False)
+    space = env.observation_space
+    assert space.dtype == np.float32 and np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))
+    low, high = np.degrees(space.low[:3]), np.degrees(space.high[:3])
+    np.testing.assert_allclose(low, -45.0 - 10.0, rtol=1e-6)  # the shoulders' stops, 10° wider
+    np.testing.assert_allclose(high, 100.0 + 10.0, rtol=1e-6)
+    obs, _ = env.reset(seed=0)
+    assert space.contains(obs)
+    while True:
+        obs, _, terminated, truncated, _ = env.step(np.full(3, -50.0, dtype=np.float32))  # opens the loops
+        assert space.contains(obs) and np.all(np.isfinite(obs))
+        if terminated or truncated:
+            break
+    assert terminated
 
 
 # -- rendering ----------------------------------------------------------------------------------------
 def test_render_gives_a_frame_and_leaves_the_simulation_alone():
-    rendered = DeltaTrackingEnv(trajectory="T1", render_mode="rgb_array", render_width=96, render_height=64)
-    plain = DeltaTrackingEnv(trajectory="T1")
+    rendered = DeltaTrackingEnv(trajectory="T1", render_mode="rgb_array", render_width=96, render_height=64, **RUN)
+    plain = DeltaTrackingEnv(trajectory="T1", **RUN)
     frames = []
     for env in (rendered, plain):
         env.reset(seed=0)
@@ -363,6 +424,50 @@ def test_render_gives_a_frame_and_leaves_the_simulation_alone():
     with pytest.warns(UserWarning, match="without a render_mode"):
         assert plain.render() is None  # no render_mode: nothing drawn
     rendered.close()
+
+
+RENDER_CODE = """
+import os
+import numpy as np
+import gymnasium as gym
+import deltasim.envs
+from mujoco.rendering.classic import gl_context
+env = gym.make("deltasim/DeltaTracking-v0", render_mode="rgb_array", render_width=64, render_height=48)
+env.reset(seed=0)
+env.step(np.zeros(3, dtype=np.float32))
+frame = env.render()
+env.close()
+print(gl_context.GLContext.__module__, frame.shape, frame.dtype, float(frame.std()))
+"""
+
+
+def _has_osmesa() -> bool:
+    import ctypes.util
+
+    return ctypes.util.find_library("OSMesa") is not None
+
+
+@pytest.mark.parametrize("backend", ["egl", pytest.param("osmesa", marks=pytest.mark.skipif(
+    not _has_osmesa(), reason="OSMesa is not installed (Debian: apt-get install libosmesa6)"))])
+def test_rgb_array_renders_headless_with_the_opengl_of_mujoco_gl(backend):
+    """MUJOCO_GL as the user set it, no display: MuJoCo's context of that backend draws the frame."""
+    environment = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "PYOPENGL_PLATFORM")}
+    done = subprocess.run([sys.executable, "-c", RENDER_CODE], capture_output=True, text=True, env={**environment, "MUJOCO_GL": backend},
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    module, shape, dtype, spread = done.stdout.split(" ", 1)[0], *done.stdout.split(" ", 1)[1].rsplit(" ", 2)
+    assert module == f"mujoco.{backend}" and shape == "(48, 64, 3)" and dtype == "uint8"
+    assert float(spread) > 5  # a picture, not a blank
+    assert done.stderr == ""
+
+
+def test_human_rendering_without_a_display_is_one_line(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(ConfigError) as caught:
+        gym.make(ENV_ID, render_mode="human")
+    message = str(caught.value)
+    assert "\n" not in message and "no display" in message and "rgb_array" in message
 
 
 # -- errors ---------------------------------------------------------------------------------------------
@@ -381,7 +486,12 @@ def test_render_gives_a_frame_and_leaves_the_simulation_alone():
     ({"max_step_cost": 0}, "max_step_cost"),
     ({"random_waypoints": 0}, "random_waypoints"),
     ({"random_z_mm": (500.0, 400.0)}, "random_z_mm"),
-    ({"render_mode": "human"}, "render_mode"),
+    ({"render_mode": "vr"}, "render_mode"),
+    ({"dtype": "float16"}, "dtype"),
+    ({"episode_start": "middle"}, "episode_start"),
+    ({"normalize_action": 1}, "normalize_action"),
+    ({"randomize": {"payload.mass_kg": {"uniform": [-5, 1]}}}, "randomize"),
+    ({"randomize": {"payload": 3}}, "randomize"),
     ({"render_width": 33}, "render_width"),
     ({"terminate_at_stop": "yes"}, "terminate_at_stop"),
     ({"trajectroy": "T1"}, "trajectroy"),
@@ -400,7 +510,7 @@ def test_bad_reset_options_and_actions_are_one_line_config_errors():
     with pytest.raises(ConfigError, match="option trajectory"):
         env.reset(options={"trajectory": "T7"})
     env.reset(options={"trajectory": "T3"})
-    assert env.config.trajectory.name == "T3"
+    assert env.config.trajectory.name.startswith("T3")
     with pytest.raises(ConfigError, match="three torques"):
         env.step(np.zeros(2))
 

@@ -115,8 +115,9 @@ PENALTY_HORIZON_STEPS = 100
 ANGLE_MARGIN_DEG = 10.0
 """Observed joint angles are bounded by the shoulders' stops widened by this (the joint limit is
 soft, and noise adds to the measurement)."""
-MAX_JOINT_SPEED_RAD_S = 20.0
-"""Bound of the observed joint speeds (the measurement saturates there): 20x the fastest of T1-T3."""
+MAX_JOINT_SPEED_RAD_S = 100.0
+"""Bound of the observed joint speeds (the measurement saturates there): 100x the fastest of T1-T3, and 20
+ standard deviations of a velocity differentiated from angles with 0.2° Gaussian noise (`worn_drive.json`)."""
 MAX_JOINT_ACCELERATION_RAD_S2 = 1000.0
 MAX_PLATFORM_SPEED_M_S = 10.0
 MAX_PLATFORM_ACCELERATION_M_S2 = 1000.0
@@ -338,6 +339,10 @@ def check_trajectory(value: Any, kinematics: Any) -> TrajectorySpec | None:
     raise _fail("trajectory", f"must be T1, T2, T3, a trajectory file, a TrajectorySpec or {RANDOM_TRAJECTORY!r}, got {value!r}")
 
 
+def _has_display() -> bool:
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
 def check_render(render_mode: Any, width: Any, height: Any, modes: list[str]) -> None:
     """The rendering options, and a display for ``human`` (the MuJoCo viewer's window)."""
     if render_mode is not None and render_mode not in modes:
@@ -345,7 +350,7 @@ def check_render(render_mode: Any, width: Any, height: Any, modes: list[str]) ->
     for option, side in (("render_width", width), ("render_height", height)):
         if _integer(option, side, 16, MAX_RENDER_SIDE_PX) % 2:
             raise _fail(option, f"must be even (a video's frame), got {side}")
-    if render_mode == "human" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+    if render_mode == "human" and not _has_display():
         raise _fail("render_mode", "'human' opens the MuJoCo viewer's window, and there is no display (DISPLAY and WAYLAND_DISPLAY "
                                    "are unset); use render_mode='rgb_array' (offscreen, MUJOCO_GL=egl or osmesa)")
 
@@ -449,11 +454,17 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         For any option that is unknown or out of range, in one line naming it.
     """
 
-    metadata: dict[str, Any] = {"render_modes": ["rgb_array", "human"], "render_fps": int(round(1.0 / CONTROL_PERIOD_S))}  # noqa: RUF012 - Gymnasium's Env declares it so
-    """One frame per control step is real time: 1000 frames per second."""
+    @property  # type: ignore[override]
+    def metadata(self) -> dict[str, Any]:
+        """Render modes: ``rgb_array``, and ``human`` where there is a display (so that Gymnasium's
+        checker, which tries every mode, passes headless); one frame per step is real time (1000 fps).
+
+        A property, so that ``gym.make(render_mode="human")`` reaches the environment, which says
+        in one line why it cannot open a window, instead of Gymnasium wrapping it in pygame's."""
+        return {"render_modes": ["rgb_array", "human"] if _has_display() else ["rgb_array"], "render_fps": int(round(1.0 / CONTROL_PERIOD_S))}
 
     def __init__(self, *, render_mode: str | None = None, render_width: int = 480, render_height: int = 480, **options: Any):
-        check_render(render_mode, render_width, render_height, self.metadata["render_modes"])
+        check_render(render_mode, render_width, render_height, ["rgb_array", "human"])
         self._plants = PlantCache(PAPER_GEOMETRY)
         self.plant = self._plants.base
         self.options = o = parse_options(self.plant.kinematics, **options)
