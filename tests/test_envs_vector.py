@@ -24,7 +24,6 @@ import pytest
 
 gym = pytest.importorskip("gymnasium", reason="the rl extra (gymnasium) is not installed: pip install 'deltasim[rl]'")
 
-import deltasim.envs  # noqa: E402
 from deltasim.envs import ENV_ID, DeltaTrackingEnv, DeltaTrackingVectorEnv  # noqa: E402
 from deltasim.errors import ConfigError  # noqa: E402
 
@@ -144,7 +143,7 @@ def test_same_step_and_disabled_autoreset():
         for vec in (next_step, same_step, disabled):
             vec.step(zero)
     last, *_ = next_step.step(zero)
-    obs, reward, terminated, truncated, info = same_step.step(zero)
+    obs, _, _, truncated, info = same_step.step(zero)
     assert truncated.all() and info["_final_obs"].all()
     np.testing.assert_array_equal(np.stack(info["final_obs"]), last)
     assert "indexes" in info["final_info"] and list(info["episode"]) == [1, 1]

@@ -62,7 +62,7 @@ class SB3VecEnv(VecEnv):
         self._seed = None
         return obs
 
-    def seed(self, seed: int | None = None) -> Sequence[None | int]:
+    def seed(self, seed: int | None = None) -> Sequence[int | None]:
         """The seed of the next reset (SB3 calls it before `reset`)."""
         self._seed = seed
         return [None if seed is None else seed + i for i in range(self.num_envs)]
@@ -71,6 +71,7 @@ class SB3VecEnv(VecEnv):
         self._actions = actions
 
     def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
+        assert self._actions is not None, "step_async first"
         obs, rewards, terminated, truncated, info = self.venv.step(self._actions)
         dones = terminated | truncated
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
@@ -80,7 +81,7 @@ class SB3VecEnv(VecEnv):
             final = info["final_info"]
             for key in ("termination", "indexes"):
                 if key in final and final["_" + key][i]:
-                    infos[i][key] = _entry(final[key], i)
+                    infos[i][key] = _entry(final[key], int(i))
         return obs, rewards.astype(np.float32), dones, infos
 
     def close(self) -> None:

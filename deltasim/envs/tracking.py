@@ -454,8 +454,8 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         For any option that is unknown or out of range, in one line naming it.
     """
 
-    @property  # type: ignore[override]
-    def metadata(self) -> dict[str, Any]:
+    @property
+    def metadata(self) -> dict[str, Any]:  # type: ignore[override]
         """Render modes: ``rgb_array``, and ``human`` where there is a display (so that Gymnasium's
         checker, which tries every mode, passes headless); one frame per step is real time (1000 fps).
 
