@@ -33,9 +33,16 @@ Prints:
     --dask-chunk), side by side; engines started and warmed up outside the timing.
 11. with --campaign: the wall time of ``deltasim campaign examples/campaigns/throughput.toml``
     (1000 samples x 2 controllers on T1) as a process, against its physics floor.
+12. the vector environment (``gymnasium.make_vec("deltasim/DeltaTracking-v0", num_envs=N)``, the
+    rl extra) per env-step against raw mj_step and the batch's own rollout, measured in turn:
+    N = --vector-envs (64) on one thread and on two, against the single env (``DeltaTrackingEnv``
+    and through ``gymnasium.make``'s wrappers) and the loop step it wraps, with the built-in FOPID
+    under a zero residual on T1's segments (the registered defaults), and with random trajectories
+    (their resets included). ``--only-env`` runs sections 8 and 12 alone.
 
 Usage: python scripts/bench.py [--traj T1] [--ctrl fopid] [--repeat 3] [--process-repeat 5] [--batch] [--jobs 2] [--env-repeat 5] [--no-fmu]
                                [--dask] [--dask-samples 16] [--dask-chunk 4] [--dask-repeat 3] [--only-dask] [--campaign]
+                               [--only-env] [--vector-envs 64] [--vector-repeat 3]
 """
 
 from __future__ import annotations
@@ -304,7 +311,7 @@ def user_controller_and_env(repeat: int) -> None:
         print(f"   loop around a constant plug-in {trivial * 1e6:6.1f} us = {trivial / physics:4.2f}x physics "
               f"(adds {(trivial - physics) * 1e6:5.1f} us); env.step skipped: no gymnasium (pip install 'deltasim[rl]')")
         return
-    env = DeltaTrackingEnv(trajectory=hold)
+    env = DeltaTrackingEnv(trajectory=hold, normalize_action=False)  # torques in N·m
     physics, trivial, env_constant = alternate(repeat, lambda: (raw_physics(0.0, 8000) * 8000, 8000), lambda: loop_runs(constant, runs),
                                                lambda: env_episodes(env, holding, runs))
     print(f"   physics (mj_step)                             {physics * 1e6:6.1f} us  1.00x")
@@ -313,8 +320,8 @@ def user_controller_and_env(repeat: int) -> None:
     print(f"   env.step, the same constant as torque action  {env_constant * 1e6:6.1f} us  {env_constant / physics:4.2f}x physics, "
           f"{env_constant / trivial:4.2f}x that loop step (aim <= 2x)")
     fopid = RunConfig(named_trajectory(TrajectoryName.T1), Controller.FOPID.value)
-    residual = DeltaTrackingEnv(trajectory=TrajectoryName.T1.value, action="residual")
-    made = gymnasium.make("deltasim/DeltaTracking-v0", trajectory=TrajectoryName.T1.value, action="residual")
+    residual = DeltaTrackingEnv(trajectory=TrajectoryName.T1.value, action="residual", episode_start="start")  # all of T1
+    made = gymnasium.make("deltasim/DeltaTracking-v0", trajectory=TrajectoryName.T1.value, action="residual", episode_start="start")
     zero = np.zeros(3)
     loop_fopid, env_fopid, env_made = alternate(repeat, lambda: loop_runs(fopid, 1), lambda: env_episodes(residual, zero, 1),
                                                 lambda: env_episodes(made, zero, 1))
@@ -322,6 +329,116 @@ def user_controller_and_env(repeat: int) -> None:
     print(f"   env.step, T1, zero residual on that FOPID     {env_fopid * 1e6:6.1f} us  {env_fopid / physics:4.2f}x physics, "
           f"{env_fopid / loop_fopid:4.2f}x the loop step (aim <= 2x)")
     print(f"   the same through gymnasium.make's wrappers    {env_made * 1e6:6.1f} us  {env_made / loop_fopid:4.2f}x the loop step")
+
+
+def _vector_steps(vec, steps: int) -> tuple[float, int]:
+    """Seconds of `steps` vector-env steps under zero actions (autoresets included), and the env-steps."""
+    zero = np.zeros(vec.action_space.shape, dtype=vec.action_space.dtype)
+    step = vec.step
+    start = time.perf_counter()
+    for _ in range(steps):
+        step(zero)
+    return time.perf_counter() - start, steps * vec.num_envs
+
+
+def _single_steps(env, steps: int, sample: bool = False) -> tuple[float, int]:
+    """Seconds of `steps` single-env steps under zero actions (or `action_space.sample()`), resets outside the timing."""
+    zero = np.zeros(env.action_space.shape, dtype=env.action_space.dtype)
+    elapsed, done = 0.0, 0
+    env.reset(seed=done)
+    while done < steps:
+        start = time.perf_counter()
+        for _ in range(500):
+            _, _, terminated, truncated, _ = env.step(env.action_space.sample() * 0.0 if sample else zero)
+            done += 1
+            if terminated or truncated:
+                break
+        elapsed += time.perf_counter() - start
+        if terminated or truncated:
+            env.reset()
+    return elapsed, done
+
+
+def _rollout_steps(n: int, steps: int) -> tuple[float, int]:
+    """Seconds of `steps` PlantBatch steps of n robots at rest near home (the batch's physics floor)."""
+    from deltasim.geometry import PAPER_GEOMETRY
+    from deltasim.plant import PlantBatch, PlantVariant
+
+    plants = PlantBatch(PAPER_GEOMETRY, None, [PlantVariant()] * n, 1)
+    hold = np.tile(plants.base.holding_torque_nm(np.array([0.0, 0.0, 0.36])), (n, 1))
+    elapsed = 0.0
+    for _ in range(steps // 250):
+        plants.reset(np.array([0.0, 0.0, 0.36]))
+        start = time.perf_counter()
+        for _ in range(250):
+            plants.step(hold)
+        elapsed += time.perf_counter() - start
+    return elapsed, (steps // 250) * 250 * n
+
+
+def vector_env_section(n: int, repeat: int) -> None:
+    """Section 12: the vector env against raw physics, its rollout, the single env and the loop step."""
+    try:
+        import gymnasium
+
+        import deltasim.envs  # noqa: F401  (registers the id)
+        from deltasim.envs import DeltaTrackingEnv
+    except ImportError:
+        print("\n12. the vector environment: skipped (pip install 'deltasim[rl]')")
+        return
+    from deltasim.simulate import RunConfig
+    from deltasim.trajectory import named_trajectory
+
+    env_id = "deltasim/DeltaTracking-v0"
+    options = dict(action="residual")  # the registered defaults otherwise: T1's segments, 3 s episodes
+    one = gymnasium.make_vec(env_id, num_envs=n, threads=1, **options)
+    two = gymnasium.make_vec(env_id, num_envs=n, threads=2, **options)
+    randoms = gymnasium.make_vec(env_id, num_envs=n, threads=1, trajectory="random", **options)
+    for vec in (one, two, randoms):
+        vec.reset(seed=0)
+    single = DeltaTrackingEnv(**options)
+    made = gymnasium.make(env_id, **options)
+    vector_steps = 300  # x n env-steps per measurement
+    fopid = RunConfig(named_trajectory(TrajectoryName.T1), Controller.FOPID.value)
+    measures = {
+        "physics": lambda: (raw_physics(0.0, 5000) * 5000, 5000),
+        "rollout": lambda: _rollout_steps(n, 500),
+        "vector 1": lambda: _vector_steps(one, vector_steps),
+        "vector 2": lambda: _vector_steps(two, vector_steps),
+        "vector random": lambda: _vector_steps(randoms, 3 * vector_steps),
+        "single": lambda: _single_steps(single, 5000),
+        "made": lambda: _single_steps(made, 5000),
+        "made sampled": lambda: _single_steps(made, 2000, sample=True),
+        "loop": lambda: loop_runs(fopid, 1),
+    }
+    samples: dict[str, list[float]] = {name: [] for name in measures}
+    for _ in range(repeat):  # in turn, so that the machine's load drifts over all of them alike
+        for name, measure in measures.items():
+            seconds, steps = measure()
+            samples[name].append(seconds / steps)
+    best = {name: min(values) for name, values in samples.items()}
+
+    def span(name: str, scale: float = 1e6) -> str:
+        return f"{best[name] * scale:6.2f} us (worst {max(samples[name]) * scale:6.2f})"
+
+    physics = best["physics"]
+    print(f"\n12. the vector environment, N = {n}, zero residual on the built-in FOPID, T1's segments "
+          f"(per env-step; best and worst of {repeat}, measured in turn on a shared machine)")
+    print(f"   physics (mj_step)                                    {span('physics')}  1.00x")
+    print(f"   PlantBatch rollout of {n} (the physics of the batch)    {span('rollout')}  {best['rollout'] / physics:4.2f}x physics")
+    print(f"   vector env, 1 thread                                 {span('vector 1')}  {best['vector 1'] / physics:4.2f}x physics "
+          f"(aim <= 1.5x), {1 / best['vector 1']:8.0f} env-steps/s")
+    print(f"   vector env, 2 threads (wall)                         {span('vector 2')}  {1 / best['vector 2']:8.0f} env-steps/s "
+          f"(aim >= 25000 on two cores)")
+    print(f"   vector env, random trajectories (resets included)    {span('vector random')}  {best['vector random'] / physics:4.2f}x physics")
+    print(f"   single env (DeltaTrackingEnv.step)                   {span('single')}  {best['single'] / physics:4.2f}x physics; "
+          f"vector env {best['single'] / best['vector 1']:4.2f}x its steps/s on 1 thread, {best['single'] / best['vector 2']:4.2f}x on 2 (aim >= 10x)")
+    print(f"   single env through gymnasium.make                    {span('made')}  {best['made'] / best['loop']:4.2f}x the loop step it wraps "
+          f"(aim <= 1.5x); its wrappers add {(best['made'] - best['single']) * 1e6:5.2f} us")
+    print(f"   the same, action_space.sample() each step            {span('made sampled')}  (Gymnasium's Box.sample is the difference)")
+    print(f"   the loop step it wraps (simulate, T1, FOPID)         {span('loop')}  {best['loop'] / physics:4.2f}x physics")
+    for vec in (one, two, randoms):
+        vec.close()
 
 
 def _fopid(step_s: float, reference):
@@ -538,7 +655,14 @@ def main() -> None:
     parser.add_argument("--dask-samples", type=int, default=16, help="samples of the section-10 campaign (x 2 controllers)")
     parser.add_argument("--dask-chunk", type=int, default=4, help="samples per task in section 10")
     parser.add_argument("--dask-repeat", type=int, default=3)
+    parser.add_argument("--only-env", action="store_true", help="only sections 8 and 12 (the environments)")
+    parser.add_argument("--vector-envs", type=int, default=64, help="robots in the section-12 vector env (default %(default)s)")
+    parser.add_argument("--vector-repeat", type=int, default=3, help="alternated measurements in section 12 (best and worst shown)")
     args = parser.parse_args()
+    if args.only_env:
+        user_controller_and_env(max(1, args.env_repeat))
+        vector_env_section(args.vector_envs, max(1, args.vector_repeat))
+        return
     if args.only_dask:
         print_dask_overhead(args.jobs, args.dask_samples, args.dask_chunk, args.dask_repeat)
         return
@@ -589,6 +713,7 @@ def main() -> None:
 
     lockstep_section(physics, args.lockstep_samples)
     user_controller_and_env(max(1, args.env_repeat))
+    vector_env_section(args.vector_envs, max(1, args.vector_repeat))
 
     if not args.no_fmu:
         try:
