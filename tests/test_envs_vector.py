@@ -217,3 +217,34 @@ def test_environments_pickle_and_copy_small_and_go_on_with_the_same_episodes(mak
     for clone in clones:
         obs, _ = clone.reset()  # the next episode of the same seeding
         np.testing.assert_array_equal(obs, expected)
+
+
+# -- Stable-Baselines3 ---------------------------------------------------------------------------------
+def test_sb3_drives_the_vector_env_through_its_vecenv_adapter():
+    """SB3's PPO learns a few hundred steps on the adapter; the adapter's dones and terminal
+    observations are the vector env's SAME_STEP ones (SB3's own autoreset convention)."""
+    pytest.importorskip("stable_baselines3", reason="Stable-Baselines3 is not installed (the learn extra: pip install torch==2.13.0 'deltasim[learn]')")
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+
+    from deltasim.envs.sb3 import SB3VecEnv
+
+    options = dict(trajectory="T3", action="residual", max_episode_steps=60)
+    venv = SB3VecEnv(3, seed=4, **options)
+    twin = gym.make_vec(ENV_ID, num_envs=3, autoreset_mode="SameStep", **options)
+    obs = venv.reset()
+    np.testing.assert_array_equal(obs, twin.reset(seed=4)[0])
+    actions = np.full((3, 3), 0.1, dtype=np.float32)
+    for _ in range(70):
+        venv.step_async(actions)
+        obs, rewards, dones, infos = venv.step_wait()
+        twin_obs, twin_rewards, terminated, truncated, twin_info = twin.step(actions)
+        np.testing.assert_array_equal(obs, twin_obs)
+        np.testing.assert_array_equal(dones, terminated | truncated)
+        for i in np.flatnonzero(dones):
+            np.testing.assert_array_equal(infos[i]["terminal_observation"], twin_info["final_obs"][i])
+            assert infos[i]["TimeLimit.truncated"] and "indexes" in infos[i]
+    model = PPO("MlpPolicy", VecNormalize(VecMonitor(SB3VecEnv(4, seed=0, **options))), n_steps=32, batch_size=64, n_epochs=1,
+                seed=0, device="cpu")
+    model.learn(256)
+    assert model.num_timesteps == 256
