@@ -22,6 +22,7 @@ Infos are merged the Gymnasium way: ``info[key][i]`` with the mask ``info["_" + 
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from typing import Any
 
@@ -157,6 +158,7 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
         """Each env's episode (trajectory, scenario, noise seed, drawn values)."""
         self._autoreset = np.zeros(n, dtype=bool)
         self._done = np.ones(n, dtype=bool)
+        self._none = np.zeros(n, dtype=bool)  # (never written)
         self._any = {"noise": False, "velocity_noise": False, "disturbance": False, "offset": False}
         m = base.model
         shoulders = [m.joint(f"shoulder{i}").id for i in (1, 2, 3)]
@@ -325,10 +327,14 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
         if np.any(self._done & ~resetting):
             raise gymnasium.error.ResetNeeded(f"{ENV_ID}: env(s) {np.flatnonzero(self._done & ~resetting).tolist()} ended: reset them")
         np.clip(a, -self._box, self._box, out=a)
-        bad_action = ~np.isfinite(a).all(axis=1) & ~resetting
+        if math.isfinite(float(a.sum())):  # the usual step: every action finite
+            bad_action = self._none
+        else:
+            bad_action = ~np.isfinite(a).all(axis=1) & ~resetting
         given = a[bad_action]  # what the messages quote
         skipped = bad_action | resetting
-        if skipped.any():
+        any_skipped = bool(skipped.any())
+        if any_skipped:
             a[skipped] = 0.0
         if self._scale is not None:
             a *= self._scale
@@ -342,7 +348,7 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
             torque = a
         applied = self.actuators.apply(k, torque, self._applied)
         ctrl = applied + rows[:, _DISTURBANCE] if self._any["disturbance"] else applied
-        if skipped.any():
+        if any_skipped:
             ctrl = np.where(skipped[:, None], 0.0, ctrl)
         plants = self.plants
         qpos = plants.qpos  # state k (a view, valid until the next step)
@@ -376,7 +382,7 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
                         reasons[int(i)] = f"{joint} reached its mechanical stop at t = {t:.3f} s"
         counted = stepped & ~diverged  # the sums of eq. (43)-(46) take step k unless it left the envelope
         self._add_sums(counted, rows, alpha, alpha_dot, applied, qpos)
-        self._applied = np.where(stepped[:, None], applied, self._applied) if skipped.any() else applied.copy()
+        self._applied = np.where(stepped[:, None], applied, self._applied) if any_skipped else applied.copy()
 
         # State k + 1: the reward, the next rows, the measurement.
         k = self._k = k + stepped
@@ -400,14 +406,14 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
         past_grid = stepped & (k >= self._n)  # no measurement exists past the run's grid: the true state
         if past_grid.any():
             new_measured[past_grid], new_measured_dot[past_grid] = alpha1[past_grid], alpha_dot1[past_grid]
-        keep = ~stepped
-        if keep.any():  # envs that did not step keep their measurement (and observation)
+        keep = skipped
+        if any_skipped:  # envs that did not step keep their measurement (and observation)
             new_measured[keep], new_measured_dot[keep] = measured[keep], measured_dot[keep]
         self._measured, self._measured_dot = new_measured, new_measured_dot
         observation = np.empty((n_envs, OBSERVATION_SIZE))
         observation[:, :3], observation[:, 3:6], observation[:, 6:] = new_measured, new_measured_dot, rows[:, _REFERENCE]
         observation = self._observe(observation)
-        if keep.any():
+        if any_skipped:
             observation[keep] = self._obs[keep]
         self._obs = observation
 

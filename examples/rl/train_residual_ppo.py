@@ -52,11 +52,12 @@ HELD_OUT_SEED = 1_000_000
 
 
 class LearningCurve(BaseCallback):
-    """After every rollout: the timesteps so far and the mean return and length of the episodes ended in it."""
+    """After every rollout: the timesteps so far and the mean return of the last `window` training episodes."""
 
-    def __init__(self):
+    def __init__(self, window: int = 32):
         super().__init__()
         self.rows: list[dict[str, float]] = []
+        self.window = window
         self._returns: list[float] = []
 
     def _on_step(self) -> bool:
@@ -66,10 +67,9 @@ class LearningCurve(BaseCallback):
         return True
 
     def _on_rollout_end(self) -> None:
-        if self._returns:
-            self.rows.append({"timesteps": float(self.num_timesteps), "mean_return": float(np.mean(self._returns)),
-                              "episodes": float(len(self._returns)), "wall_s": time.perf_counter() - self.started})
-            self._returns = []
+        if len(self._returns) >= self.window:
+            self.rows.append({"timesteps": float(self.num_timesteps), "mean_return": float(np.mean(self._returns[-self.window:])),
+                              "wall_s": time.perf_counter() - self.started})
 
     def _on_training_start(self) -> None:
         self.started = time.perf_counter()
@@ -111,7 +111,7 @@ def figures(out: Path, curve: list[dict[str, float]], before: dict, after: dict,
 
     fig, ax = plt.subplots(figsize=(6.4, 3.6), constrained_layout=True)
     ax.plot([r["timesteps"] for r in curve], [r["mean_return"] for r in curve], marker=".")
-    ax.set(xlabel="environment steps", ylabel="mean episode return (3 s episodes)", title="PPO residual on computed-torque FOPID")
+    ax.set(xlabel="environment steps", ylabel="mean return of the last 32 episodes (3 s each)", title="PPO residual on computed-torque FOPID")
     ax.grid(alpha=0.3)
     save_figure(fig, out / "learning_curve.png", dpi=120)
     plt.close(fig)
@@ -132,7 +132,7 @@ def figures(out: Path, curve: list[dict[str, float]], before: dict, after: dict,
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", default="runs/rl_residual", help="output folder (default %(default)s)")
-    parser.add_argument("--timesteps", type=int, default=300_000, help="environment steps of training (default %(default)s)")
+    parser.add_argument("--timesteps", type=int, default=600_000, help="environment steps of training (default %(default)s)")
     parser.add_argument("--envs", type=int, default=16, help="robots in the vector env (default %(default)s)")
     parser.add_argument("--held-out", type=int, default=10, help="held-out random trajectories (default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the training episodes and of PPO (default %(default)s)")
@@ -146,8 +146,10 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     started = time.perf_counter()
     venv = VecNormalize(VecMonitor(SB3VecEnv(args.envs, seed=args.seed, **ENV_OPTIONS)), gamma=0.99)
+    # State-dependent exploration (gSDE): at 1 kHz white action noise averages out before it moves
+    # the robot; a noise that is a function of the state, drawn once per rollout, explores smooth residuals.
     model = PPO("MlpPolicy", venv, n_steps=512, batch_size=1024, n_epochs=5, learning_rate=3e-4, gamma=0.99, gae_lambda=0.95,
-                policy_kwargs=dict(net_arch=[64, 64], log_std_init=-1.5), seed=args.seed, verbose=0, device="cpu")
+                use_sde=True, policy_kwargs=dict(net_arch=[64, 64], log_std_init=-2.0), seed=args.seed, verbose=0, device="cpu")
     curve = LearningCurve()
     model.learn(args.timesteps, callback=curve)
     trained_s = time.perf_counter() - started
