@@ -248,3 +248,27 @@ def test_sb3_drives_the_vector_env_through_its_vecenv_adapter():
                 seed=0, device="cpu")
     model.learn(256)
     assert model.num_timesteps == 256
+
+
+def test_frame_skip_holds_the_action_and_sums_the_rewards():
+    """frame_skip = 5 (Gymnasium MuJoCo's name): one step is five control periods under the same
+    action, as five single-env steps; the step limit counts steps; an env that ends within a step waits."""
+    options = dict(trajectory="T2", action="residual", dtype="float64", frame_skip=5, randomize={"delay.steps": {"choice": [0, 1]}})
+    singles = [gym.make(ENV_ID, max_episode_steps=90, **options) for _ in range(3)]
+    vec = gym.make_vec(ENV_ID, num_envs=3, max_episode_steps=90, **options)
+    for i, env in enumerate(singles):
+        env.reset(seed=i)
+    vec.reset(seed=0)
+    rng = np.random.default_rng(3)
+    assert lockstep(vec, singles, lambda step: rng.uniform(-0.2, 0.2, (3, 3)), 200) >= 6
+    assert vec.episodes[0] is not None and vec._k[0] % 5 == 0
+
+    plain = DeltaTrackingEnv(trajectory="T3", episode_start="start", dtype="float64")
+    skipping = DeltaTrackingEnv(trajectory="T3", episode_start="start", dtype="float64", frame_skip=5)
+    plain.reset(seed=1)
+    skipping.reset(seed=1)
+    action = np.array([0.01, -0.02, 0.0])
+    steps = [plain.step(action) for _ in range(5)]
+    obs, reward, _, _, info = skipping.step(action)
+    assert reward == pytest.approx(sum(s[1] for s in steps), rel=1e-15) and info["step"] == 5
+    np.testing.assert_array_equal(obs, steps[-1][0])

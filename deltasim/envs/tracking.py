@@ -253,6 +253,8 @@ class TrackingOptions:
     termination_penalty: float
     terminate_at_stop: bool
     episode_start: str
+    frame_skip: int
+    """Control periods per `step`, the action held (Gymnasium's MuJoCo environments' frame_skip)."""
     random: tuple[int, float, tuple[float, float]]
     fixed: dict[str, Any] = field(default_factory=dict)
     varied: dict[str, Any] = field(default_factory=dict)
@@ -265,6 +267,7 @@ _OPTION_DEFAULTS: dict[str, Any] = dict(
     normalize_action=True, dtype=ObservationType.FLOAT32.value, controller=Controller.FOPID.value, gains=GainsPreset.PAPER.value,
     parameters=ParametersPreset.AUTHORS.value, fopid_derivative=DerivativeInput.RATE.value, joint_weight=1.0, velocity_weight=1.0,
     torque_weight=1e-3, max_step_cost=100.0, termination_penalty=None, terminate_at_stop=True, episode_start=EpisodeStart.WAYPOINT.value,
+    frame_skip=1,
     randomize=None, random_waypoints=DEFAULT_RANDOM_WAYPOINTS, random_radius_mm=DEFAULT_RANDOM_RADIUS_MM, random_z_mm=DEFAULT_RANDOM_Z_MM,
 )
 """Every option of the environment but rendering, with its default (``docs/gym.md`` has the table)."""
@@ -320,6 +323,7 @@ def parse_options(kinematics: Any, **options: Any) -> TrackingOptions:
         normalize_action=o["normalize_action"], dtype=np.dtype(o["dtype"]).type, controller=str(o["controller"]), gains=o["gains"],
         parameters=o["parameters"], fopid_derivative=str(o["fopid_derivative"]), weights_rad=weights, max_step_cost=max_step_cost,
         termination_penalty=penalty, terminate_at_stop=o["terminate_at_stop"], episode_start=str(o["episode_start"]),
+        frame_skip=_integer("frame_skip", o["frame_skip"], 1, 1000),
         random=(waypoints, radius, (low_z, high_z)), fixed=fixed, varied=varied, kwargs=dict(options),
     )
 
@@ -485,6 +489,7 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         self._obs_low, self._obs_high = observation_bounds(self.plant.geometry)
         self.observation_space = spaces.Box(self._obs_low.astype(o.dtype), self._obs_high.astype(o.dtype), dtype=o.dtype)
         self._dtype = o.dtype
+        self._frame_skip = o.frame_skip
         self._low, self._high = -np.full(3, box), np.full(3, box)
         self._limit_squared = box * box
         self._scale = o.action_limit_nm if o.normalize_action else None
@@ -594,7 +599,20 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         return observation.astype(self._dtype)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
-        """Apply `action` for one control period; returns (observation, reward, terminated, truncated, info)."""
+        """Apply `action` for `frame_skip` control periods (1 ms each); returns (observation, reward
+        summed over them, terminated, truncated, info)."""
+        if self._frame_skip == 1:
+            return self._control_step(action)
+        total = 0.0
+        for _ in range(self._frame_skip):
+            observation, reward, terminated, truncated, info = self._control_step(action)
+            total += float(reward)
+            if terminated or truncated:
+                break
+        return observation, total, terminated, truncated, info
+
+    def _control_step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
+        """One control period under `action`."""
         if self._done:
             raise gymnasium.error.ResetNeeded(f"{ENV_ID}: the episode has ended (or not begun): call reset()")
         k = self._k

@@ -119,6 +119,7 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
         self.action_space = batch_space(self.single_action_space, n)
         self.observation_space = batch_space(self.single_observation_space, n)
         self._box, self._dtype = box, o.dtype
+        self.frame_skip = o.frame_skip
         self._scale = o.action_limit_nm if o.normalize_action else None
         self._runs = np.arange(n)
         self.dt = CONTROL_PERIOD_S
@@ -143,6 +144,7 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
         self._plans: OrderedDict[TrajectorySpec, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._starts: dict[tuple[float, ...], np.ndarray] = {}
         self._k = np.zeros(n, dtype=int)
+        self._calls = np.zeros(n, dtype=int)  # step calls of each env's episode (what the step limit counts)
         self._n = np.ones(n, dtype=int)
         self._last = np.ones(n, dtype=int)
         self._rows = np.zeros((n, _COLUMNS))
@@ -229,7 +231,7 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
         delay = scenario.delay.steps if scenario.delay is not None else 0
         if delay >= n:
             raise _fail("scenario", f"delay.steps {delay} is not shorter than the run ({n} control steps)")
-        last = n if self.limit is None else min(n, self.limit)
+        last = n if self.limit is None else min(n, self.limit * self.frame_skip)
         rows = last + 1
         if rows > self._table.shape[1]:  # a longer episode than any before (no step limit)
             grown = np.zeros((self.num_envs, rows, _COLUMNS))
@@ -261,7 +263,7 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
         self.plants.reset_runs(np.array([i]), self._starts[start])
         self.sensors.set_run(i, scenario)
         self.actuators.set_run(i, scenario)
-        self._k[i], self._n[i], self._last[i] = 0, n, last
+        self._k[i], self._n[i], self._last[i], self._calls[i] = 0, n, last, 0
         self._rows[i] = table[0]
         self._applied[i] = 0.0
         for sums in self._sums.values():
@@ -316,10 +318,9 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
         return self._obs.copy(), infos
 
     # -- the step of every env ----------------------------------------------------------------------
-    @np.errstate(over="ignore", invalid="ignore")  # a diverging state's inf/NaN are why its episode ends
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
-        """Apply each env's action for one control period (see the module docstring for autoreset)."""
-        n_envs, o = self.num_envs, self.options
+        """Apply each env's action for `frame_skip` control periods (see the module docstring for autoreset)."""
+        n_envs = self.num_envs
         a = np.array(actions, dtype=float)  # a copy: the caller's array is left alone
         if a.shape != (n_envs, 3):
             raise ConfigError(f"{ENV_ID}: actions are three torques per env, shape ({n_envs}, 3), got {a.shape}")
@@ -327,11 +328,36 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
         if np.any(self._done & ~resetting):
             raise gymnasium.error.ResetNeeded(f"{ENV_ID}: env(s) {np.flatnonzero(self._done & ~resetting).tolist()} ended: reset them")
         np.clip(a, -self._box, self._box, out=a)
+        rewards, terminated, truncated, reasons = self._control_step(a, resetting)
+        frozen = resetting | terminated | truncated
+        for _ in range(self.frame_skip - 1):  # the same action held; an env that ended within the step waits
+            if frozen.all():
+                break
+            more, te, tr, why = self._control_step(a, frozen)
+            rewards += more
+            terminated |= te
+            truncated |= tr
+            reasons.update(why)
+            frozen |= te | tr
+        self._calls += ~resetting
+        if self.limit is not None:  # the step limit counts step calls, as Gymnasium's TimeLimit does
+            truncated |= ~resetting & (self._calls >= self.limit)
+        return self._finish_step(rewards, terminated, truncated, reasons, resetting)
+
+    @np.errstate(over="ignore", invalid="ignore")  # a diverging state's inf/NaN are why its episode ends
+    def _control_step(self, a: np.ndarray, resetting: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[int, str]]:
+        """One control period of every env not in `resetting` (those keep their state and observation,
+        reward 0) under the clipped actions `a`: (rewards, terminated, truncated at the trajectory's
+        end, {env: reason})."""
+        n_envs, o = self.num_envs, self.options
+        a = a.copy()
         if math.isfinite(float(a.sum())):  # the usual step: every action finite
             bad_action = self._none
         else:
             bad_action = ~np.isfinite(a).all(axis=1) & ~resetting
-        given = a[bad_action]  # what the messages quote
+        reasons: dict[int, str] = {}
+        for r, action in zip(np.flatnonzero(bad_action).tolist(), a[bad_action]):
+            reasons[r] = self._bad_action_reason(r, action)
         skipped = bad_action | resetting
         any_skipped = bool(skipped.any())
         if any_skipped:
@@ -364,7 +390,6 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
         torque_nm2 = np.einsum("ij,ij->i", torque, torque)
         suspect = stepped & ~((torque_nm2 <= _SCREEN_TORQUE_NM2) & (closure_m2 <= _SCREEN_CLOSURE_M2) & np.isfinite(alpha).all(axis=1)
                               & plants.time_ok)
-        reasons: dict[int, str] = {}
         for i in np.flatnonzero(suspect):
             closure_mm = np.sqrt(np.max(np.einsum("jk,jk->j", gap[i], gap[i]))) * 1e3
             failure = first_failure(rows[i:i + 1, 0], alpha[i:i + 1], torque[i:i + 1], np.array([closure_mm]), not plants.time_ok[i])
@@ -372,6 +397,7 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
                 reasons[int(i)] = failure[1]
         diverged = np.zeros(n_envs, dtype=bool)
         diverged[list(reasons)] = True
+        diverged &= ~bad_action
         if at_stop is not None:
             for i, j in zip(*np.nonzero(at_stop & stepped[:, None])):
                 self._stops[int(i)].setdefault(self._joint_names[int(j)], float(rows[i, 0]))
@@ -396,8 +422,6 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
         terminated[list(reasons)] = True
         terminated |= bad_action
         truncated = stepped & ~terminated & (k >= self._n)  # the trajectory's end
-        if self.limit is not None:  # the step limit counts every step call, as Gymnasium's TimeLimit does
-            truncated |= ~resetting & (k + bad_action >= self.limit)
         rewards[terminated] -= o.termination_penalty
         rewards[bad_action] = -o.max_step_cost - o.termination_penalty
         rewards[resetting] = 0.0
@@ -416,14 +440,17 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
         if any_skipped:
             observation[keep] = self._obs[keep]
         self._obs = observation
+        return rewards, terminated, truncated, reasons
 
+    def _finish_step(self, rewards: np.ndarray, terminated: np.ndarray, truncated: np.ndarray, reasons: dict[int, str],
+                     resetting: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """The infos of a step and the autoresets."""
+        n_envs, k, observation = self.num_envs, self._k, self._obs
         infos: dict[str, Any] = {"step": k.copy(), "_step": np.ones(n_envs, dtype=bool)}
         ended = terminated | truncated
         final: dict[str, Any] = {}
-        quoted = dict(zip(np.flatnonzero(bad_action).tolist(), given))
         for i in np.flatnonzero(ended):
-            reason = reasons.get(int(i)) if not bad_action[i] else self._bad_action_reason(int(i), quoted[int(i)])
-            final = self._add_info(final, self._final_info(int(i), reason), int(i))
+            final = self._add_info(final, self._final_info(int(i), reasons.get(int(i)) if terminated[i] else None), int(i))
         if self.autoreset_mode == AutoresetMode.SAME_STEP:
             if ended.any():
                 final["step"], final["_step"] = k.copy(), ended.copy()

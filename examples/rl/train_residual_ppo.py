@@ -47,6 +47,9 @@ ENV_OPTIONS = dict(trajectory="random", action="residual", action_limit_nm=5.0, 
                    joint_weight=1.0, velocity_weight=0.01, torque_weight=0.0)
 """A residual of at most ±5 N·m on each motor; the reward is the joint error (deg²), with the
 rate error's weight small and no torque cost, so that it scores what the RMSE measures."""
+GAMMA = 0.999
+"""A discount that looks about 1 s ahead (1000 steps): the closed loop answers a residual over
+tens to hundreds of milliseconds, longer than γ = 0.99's 0.1 s."""
 HELD_OUT_SEED = 1_000_000
 """Held-out trajectories are episodes of seeds from here on; training uses seeds 0 .. envs − 1."""
 
@@ -145,11 +148,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     torch.set_num_threads(args.threads)
     started = time.perf_counter()
-    venv = VecNormalize(VecMonitor(SB3VecEnv(args.envs, seed=args.seed, **ENV_OPTIONS)), gamma=0.99)
-    # State-dependent exploration (gSDE): at 1 kHz white action noise averages out before it moves
-    # the robot; a noise that is a function of the state, drawn once per rollout, explores smooth residuals.
-    model = PPO("MlpPolicy", venv, n_steps=512, batch_size=1024, n_epochs=5, learning_rate=3e-4, gamma=0.99, gae_lambda=0.95,
-                use_sde=True, policy_kwargs=dict(net_arch=[64, 64], log_std_init=-2.0), seed=args.seed, verbose=0, device="cpu")
+    venv = VecNormalize(VecMonitor(SB3VecEnv(args.envs, seed=args.seed, **ENV_OPTIONS)), gamma=GAMMA)
+    model = PPO("MlpPolicy", venv, n_steps=512, batch_size=1024, n_epochs=5, learning_rate=3e-4, gamma=GAMMA, gae_lambda=0.98,
+                policy_kwargs=dict(net_arch=[64, 64], log_std_init=-1.5), seed=args.seed, verbose=0, device="cpu")
     curve = LearningCurve()
     model.learn(args.timesteps, callback=curve)
     trained_s = time.perf_counter() - started
