@@ -443,6 +443,8 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         Subtracted from the reward of a terminating step (default `max_step_cost` × `PENALTY_HORIZON_STEPS`).
     terminate_at_stop
         End the episode when a joint reaches its mechanical stop (default True).
+    frame_skip
+        Control periods per `step` (default 1): the action held, the rewards summed.
     random_waypoints, random_radius_mm, random_z_mm
         How ``"random"`` trajectories are drawn (3 waypoints after home, within 200 mm of the
         axis, z from 380 to 500 mm).

@@ -43,13 +43,18 @@ from deltasim.scenarios import Scenario
 SCENARIO = Scenario.from_dict({"name": "payload_mismatch", "payload": {"mass_kg": 4.0},
                                "mismatch": {"inertia_scale": 0.8, "gravity_scale": 0.9}})
 """The unmodelled payload and the model mismatch the residual learns to make up for."""
-ENV_OPTIONS = dict(trajectory="random", action="residual", action_limit_nm=5.0, scenario=SCENARIO,
+FRAME_SKIP = 10
+"""The policy acts every 10 ms (100 Hz; the FOPID under it still runs at 1 kHz): at 1 kHz, white
+exploration noise averages out before it moves the robot, and the credit of an action is spread
+over a thousand steps a second."""
+EPISODE_STEPS = 300
+"""3 s episodes (in policy steps)."""
+ENV_OPTIONS = dict(trajectory="random", action="residual", action_limit_nm=5.0, scenario=SCENARIO, frame_skip=FRAME_SKIP,
                    joint_weight=1.0, velocity_weight=0.01, torque_weight=0.0)
 """A residual of at most ±5 N·m on each motor; the reward is the joint error (deg²), with the
 rate error's weight small and no torque cost, so that it scores what the RMSE measures."""
-GAMMA = 0.999
-"""A discount that looks about 1 s ahead (1000 steps): the closed loop answers a residual over
-tens to hundreds of milliseconds, longer than γ = 0.99's 0.1 s."""
+GAMMA = 0.99
+"""About 1 s ahead at 100 Hz: the closed loop answers a residual over tens to hundreds of milliseconds."""
 HELD_OUT_SEED = 1_000_000
 """Held-out trajectories are episodes of seeds from here on; training uses seeds 0 .. envs − 1."""
 
@@ -85,24 +90,23 @@ def evaluate(policy, normalization: VecNormalize | None, seeds: list[int], episo
     out, series = [], {}
     for n, seed in enumerate(seeds):
         obs, _ = env.reset(seed=seed)
-        steps = 0
-        while True:
+        steps, k = 0, 0
             if policy is None:
                 action = np.zeros(3, dtype=np.float32)
             else:
                 action, _ = policy.predict(normalization.normalize_obs(obs[None]) if normalization else obs[None], deterministic=True)
                 action = action[0]
             obs, _, terminated, truncated, info = env.step(action)
-            steps += 1
+            steps, k = steps + 1, info["step"]
             if terminated or truncated or steps == episode_steps:
                 break
         record = env.loop.record
-        error = np.degrees(record.alpha_rad[:steps] - record.reference_alpha_rad[:steps])
+        error = np.degrees(record.alpha_rad[:k] - record.reference_alpha_rad[:k])
         out.append(float(np.mean(np.sqrt(np.mean(error**2, axis=0)))))
         if terminated:
             raise DeltaSimError(f"held-out episode {seed} terminated: {info.get('termination')}")
         if n == 0:
-            series = {"t_s": record.time_s[:steps], "error_deg": error}
+            series = {"t_s": record.time_s[:k], "error_deg": error}
     return out, series
 
 
@@ -114,7 +118,7 @@ def figures(out: Path, curve: list[dict[str, float]], before: dict, after: dict,
 
     fig, ax = plt.subplots(figsize=(6.4, 3.6), constrained_layout=True)
     ax.plot([r["timesteps"] for r in curve], [r["mean_return"] for r in curve], marker=".")
-    ax.set(xlabel="environment steps", ylabel="mean return of the last 32 episodes (3 s each)", title="PPO residual on computed-torque FOPID")
+    ax.set(xlabel="policy steps (10 ms each)", ylabel="mean return of the last 32 episodes (3 s each)", title="PPO residual on computed-torque FOPID")
     ax.grid(alpha=0.3)
     save_figure(fig, out / "learning_curve.png", dpi=120)
     plt.close(fig)
@@ -135,7 +139,7 @@ def figures(out: Path, curve: list[dict[str, float]], before: dict, after: dict,
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", default="runs/rl_residual", help="output folder (default %(default)s)")
-    parser.add_argument("--timesteps", type=int, default=600_000, help="environment steps of training (default %(default)s)")
+    parser.add_argument("--timesteps", type=int, default=100_000, help="policy steps of training, 10 ms each (default %(default)s)")
     parser.add_argument("--envs", type=int, default=16, help="robots in the vector env (default %(default)s)")
     parser.add_argument("--held-out", type=int, default=10, help="held-out random trajectories (default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the training episodes and of PPO (default %(default)s)")
@@ -148,9 +152,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     torch.set_num_threads(args.threads)
     started = time.perf_counter()
-    venv = VecNormalize(VecMonitor(SB3VecEnv(args.envs, seed=args.seed, **ENV_OPTIONS)), gamma=GAMMA)
-    model = PPO("MlpPolicy", venv, n_steps=512, batch_size=1024, n_epochs=5, learning_rate=3e-4, gamma=GAMMA, gae_lambda=0.98,
-                policy_kwargs=dict(net_arch=[64, 64], log_std_init=-1.5), seed=args.seed, verbose=0, device="cpu")
+    venv = VecNormalize(VecMonitor(SB3VecEnv(args.envs, max_episode_steps=EPISODE_STEPS, seed=args.seed, **ENV_OPTIONS)), gamma=GAMMA)
+    model = PPO("MlpPolicy", venv, n_steps=256, batch_size=512, n_epochs=10, learning_rate=3e-4, gamma=GAMMA, gae_lambda=0.95,
+                policy_kwargs=dict(net_arch=[64, 64], log_std_init=-1.0), seed=args.seed, verbose=0, device="cpu")
     curve = LearningCurve()
     model.learn(args.timesteps, callback=curve)
     trained_s = time.perf_counter() - started
@@ -163,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     seeds = list(range(HELD_OUT_SEED, HELD_OUT_SEED + args.held_out))
     results = {"timesteps": args.timesteps, "envs": args.envs, "seed": args.seed, "training_wall_s": trained_s, "curve": curve.rows,
                "scenario": SCENARIO.to_dict(), "held_out_seeds": seeds}
-    for label, steps in (("3 s", 3000), ("whole", None)):
+    for label, steps in (("3 s", EPISODE_STEPS), ("whole", None)):
         before, series_before = evaluate(None, None, seeds, steps)
         after, series_after = evaluate(model, venv, seeds, steps)
         results[f"rmse_joint_deg_{label.replace(' ', '')}"] = {"fopid": before, "fopid_residual": after}
