@@ -91,6 +91,7 @@ def evaluate(policy, normalization: VecNormalize | None, seeds: list[int], episo
     for n, seed in enumerate(seeds):
         obs, _ = env.reset(seed=seed)
         steps, k = 0, 0
+        while True:
             if policy is None:
                 action = np.zeros(3, dtype=np.float32)
             else:
