@@ -111,7 +111,7 @@ def evaluate(policy, normalization: VecNormalize | None, seeds: list[int], episo
     return out, series
 
 
-def figures(out: Path, curve: list[dict[str, float]], before: dict, after: dict, rmse_before: float, rmse_after: float) -> None:
+def figures(out: Path, curve: list[dict[str, float]], before: dict, after: dict, rmse_before: list[float], rmse_after: list[float]) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -126,13 +126,15 @@ def figures(out: Path, curve: list[dict[str, float]], before: dict, after: dict,
 
     fig, axes = plt.subplots(3, 1, figsize=(6.4, 6.0), sharex=True, constrained_layout=True)
     for j, ax in enumerate(axes):
-        ax.plot(before["t_s"], before["error_deg"][:, j], label=f"FOPID alone (RMSE {rmse_before:.3f}°, mean of the held-out set)", lw=0.9)
-        ax.plot(after["t_s"], after["error_deg"][:, j], label=f"FOPID + learned residual ({rmse_after:.3f}°)", lw=0.9)
+        ax.plot(before["t_s"], before["error_deg"][:, j], label=f"FOPID alone (joint RMSE {rmse_before[0]:.3f}°)", lw=0.9)
+        ax.plot(after["t_s"], after["error_deg"][:, j], label=f"FOPID + learned residual ({rmse_after[0]:.3f}°)", lw=0.9)
         ax.set_ylabel(f"α{j + 1} error (°)")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8, loc="upper right")
     axes[-1].set_xlabel("t (s)")
-    fig.suptitle("a held-out random trajectory, 4 kg unmodelled payload, model ×0.8 / ×0.9")
+    fig.suptitle(f"a held-out random trajectory (4 kg unmodelled payload, model ×0.8 / ×0.9)\n"
+                 f"mean joint RMSE of {len(rmse_before)} held-out: {np.mean(rmse_before):.3f}° alone, {np.mean(rmse_after):.3f}° with the residual",
+                 fontsize=10)
     save_figure(fig, out / "tracking.png", dpi=120)
     plt.close(fig)
 
@@ -140,7 +142,7 @@ def figures(out: Path, curve: list[dict[str, float]], before: dict, after: dict,
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", default="runs/rl_residual", help="output folder (default %(default)s)")
-    parser.add_argument("--timesteps", type=int, default=100_000, help="policy steps of training, 10 ms each (default %(default)s)")
+    parser.add_argument("--timesteps", type=int, default=300_000, help="policy steps of training, 10 ms each (default %(default)s)")
     parser.add_argument("--envs", type=int, default=16, help="robots in the vector env (default %(default)s)")
     parser.add_argument("--held-out", type=int, default=10, help="held-out random trajectories (default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the training episodes and of PPO (default %(default)s)")
@@ -175,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"held-out ({label}): joint RMSE FOPID {np.mean(before):.4f}°, FOPID + residual {np.mean(after):.4f}° "
               f"(better on {sum(a < b for a, b in zip(after, before))} of {len(seeds)})")
         if steps is None:
-            figures(out, curve.rows, series_before, series_after, float(np.mean(before)), float(np.mean(after)))
+            figures(out, curve.rows, series_before, series_after, before, after)
     results["wall_s"] = time.perf_counter() - started
     write_json(out / "results.json", results)
     print(f"trained {args.timesteps} steps in {trained_s:.0f} s; everything {results['wall_s']:.0f} s; wrote {out}")
