@@ -2,10 +2,10 @@
 
 The plant carries a payload the controller does not know (4 kg) and the computed-torque model is
 off (inertia ×0.8, gravity and load terms ×0.9): the FOPID alone tracks random trajectories with
-a joint RMSE of about 0.27° (0.02° without them). PPO (Stable-Baselines3) learns a residual
+a joint RMSE of about 0.25° (0.02° without them). PPO (Stable-Baselines3) learns a residual
 torque, added to computed torque, from what the controller measures and the reference, on
 `deltasim.envs.sb3.SB3VecEnv`: 16 robots stepped by one batched physics call per step, random
-trajectories, 3 s episodes. The policy is then compared with the zero residual (the FOPID alone)
+trajectories, 3 s episodes, the policy acting every 10 ms (``frame_skip=10``) over the 1 kHz FOPID. The policy is then compared with the zero residual (the FOPID alone)
 on held-out random trajectories (seeds never trained on)::
 
     pip install torch==2.13.0 'deltasim[learn]'       # a CPU PyTorch, then Stable-Baselines3
