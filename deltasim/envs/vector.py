@@ -9,8 +9,9 @@ trajectory (a segment, or a random one), scenario (``randomize``), noise seed an
 as the single env draws it (`deltasim.envs.episodes`), so env i of ``reset(seed=s)`` runs the
 episodes of a single env reset with seed s + i (Gymnasium's convention), to round-off
 (`tests/test_envs_vector.py`). Observation, action, reward, termination and the end-of-episode
-info are the single env's; the episode's step limit is ``max_episode_steps`` (make_vec passes
-the registered 3000).
+info are the single env's (``frame_skip`` included); the episode's step limit is
+``max_episode_steps`` (make_vec passes the registered 3000), counted in steps as Gymnasium's
+``TimeLimit`` counts them.
 
 Autoreset: Gymnasium's modes (`gymnasium.vector.AutoresetMode`), ``NEXT_STEP`` by default as
 for Gymnasium's own vector envs: the step after an env's last one resets it (its action is
