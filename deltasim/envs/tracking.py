@@ -595,7 +595,7 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
 
     def _observe(self, observation: np.ndarray) -> np.ndarray:
         """The observation as the space has it: within its bounds, finite, in its dtype."""
-        np.clip(observation, self._obs_low, self._obs_high, out=observation)
+        np.minimum(np.maximum(observation, self._obs_low, out=observation), self._obs_high, out=observation)  # np.clip, without its wrappers
         if not math.isfinite(observation @ observation):  # a diverging state (the step that says so follows)
             np.nan_to_num(observation, copy=False, nan=0.0)
         return observation.astype(self._dtype)

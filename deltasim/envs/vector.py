@@ -286,7 +286,7 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
         return self._rows[:, columns] if self._any[flag] else None
 
     def _observe(self, observation: np.ndarray) -> np.ndarray:
-        np.clip(observation, self._obs_low, self._obs_high, out=observation)
+        np.minimum(np.maximum(observation, self._obs_low, out=observation), self._obs_high, out=observation)  # np.clip, without its wrappers
         if not np.isfinite(observation).all():
             np.nan_to_num(observation, copy=False, nan=0.0)
         return observation.astype(self._dtype)
@@ -493,10 +493,10 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
                   qpos: np.ndarray) -> None:
         w = counted[:, None]
         position_mm = (qpos[:, self._platform] * self._base_sign + self._base_offset) * 1e3
-        joint = np.degrees(rows[:, 1:4] - alpha)
-        joint *= joint
-        rate = np.degrees(rows[:, 4:7] - alpha_dot)
-        rate *= rate
+        error = rows[:, 1:7] - np.concatenate((alpha, alpha_dot), axis=1)  # joint and rate errors (rad, rad/s)
+        np.degrees(error, out=error)
+        error *= error
+        joint = error[:, :3]
         position = rows[:, 10:13] * 1e3 - position_mm
         position *= position
         every = bool(counted.all())
@@ -504,7 +504,7 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
         s["position"] += position if every else np.where(w, position, 0.0)
         s["joint"] += joint if every else np.where(w, joint, 0.0)
         s["torque"] += applied * applied if every else np.where(w, applied * applied, 0.0)
-        s["tracking"] += joint + rate if every else np.where(w, joint + rate, 0.0)
+        s["tracking"] += joint + error[:, 3:] if every else np.where(w, joint + error[:, 3:], 0.0)
         self._steps += counted
 
     def _final_info(self, i: int, reason: str | None) -> dict[str, Any]:
