@@ -411,32 +411,50 @@ def vector_env_section(n: int, repeat: int) -> None:
         "made sampled": lambda: _single_steps(made, 2000, sample=True),
         "loop": lambda: loop_runs(fopid, 1),
     }
+    # In turn, each measurement between two of raw physics: the ratios are taken against the physics
+    # measured just before and after it (the machine's load drifts within seconds), per round.
     samples: dict[str, list[float]] = {name: [] for name in measures}
-    for _ in range(repeat):  # in turn, so that the machine's load drifts over all of them alike
+    ratios: dict[str, list[float]] = {name: [] for name in measures}
+    physics_of = measures.pop("physics")
+    for _ in range(repeat):
+        before = physics_of()
         for name, measure in measures.items():
             seconds, steps = measure()
+            after = physics_of()
+            physics_now = 0.5 * (before[0] / before[1] + after[0] / after[1])
             samples[name].append(seconds / steps)
+            ratios[name].append(seconds / steps / physics_now)
+            samples["physics"].append(physics_now)
+            before = after
     best = {name: min(values) for name, values in samples.items()}
 
-    def span(name: str, scale: float = 1e6) -> str:
-        return f"{best[name] * scale:6.2f} us (worst {max(samples[name]) * scale:6.2f})"
+    def span(name: str) -> str:
+        values = sorted(ratios[name])
+        return f"{values[0]:4.2f}-{values[-1]:4.2f}x physics (median {values[len(values) // 2]:4.2f}x)"
 
-    physics = best["physics"]
-    print(f"\n12. the vector environment, N = {n}, zero residual on the built-in FOPID, T1's segments "
-          f"(per env-step; best and worst of {repeat}, measured in turn on a shared machine)")
-    print(f"   physics (mj_step)                                    {span('physics')}  1.00x")
-    print(f"   PlantBatch rollout of {n} (the physics of the batch)    {span('rollout')}  {best['rollout'] / physics:4.2f}x physics")
-    print(f"   vector env, 1 thread                                 {span('vector 1')}  {best['vector 1'] / physics:4.2f}x physics "
-          f"(aim <= 1.5x), {1 / best['vector 1']:8.0f} env-steps/s")
-    print(f"   vector env, 2 threads (wall)                         {span('vector 2')}  {1 / best['vector 2']:8.0f} env-steps/s "
-          f"(aim >= 25000 on two cores)")
-    print(f"   vector env, random trajectories (resets included)    {span('vector random')}  {best['vector random'] / physics:4.2f}x physics")
-    print(f"   single env (DeltaTrackingEnv.step)                   {span('single')}  {best['single'] / physics:4.2f}x physics; "
-          f"vector env {best['single'] / best['vector 1']:4.2f}x its steps/s on 1 thread, {best['single'] / best['vector 2']:4.2f}x on 2 (aim >= 10x)")
-    print(f"   single env through gymnasium.make                    {span('made')}  {best['made'] / best['loop']:4.2f}x the loop step it wraps "
-          f"(aim <= 1.5x); its wrappers add {(best['made'] - best['single']) * 1e6:5.2f} us")
-    print(f"   the same, action_space.sample() each step            {span('made sampled')}  (Gymnasium's Box.sample is the difference)")
-    print(f"   the loop step it wraps (simulate, T1, FOPID)         {span('loop')}  {best['loop'] / physics:4.2f}x physics")
+    def us(name: str) -> str:
+        return f"{best[name] * 1e6:6.2f} us"
+
+    ratio_to = {name: sorted(a / b for a, b in zip(samples[name], samples[other])) for name, other in
+                (("made", "loop"), ("single", "loop"))}
+    speedup = sorted(a / b for a, b in zip(samples["single"], samples["vector 1"]))
+    speedup2 = sorted(a / b for a, b in zip(samples["single"], samples["vector 2"]))
+    print(f"\n12. the vector environment, N = {n}, zero residual on the built-in FOPID, T1's segments (per env-step; "
+          f"ratios to the raw physics measured just before and after, over {repeat} rounds: the machine is shared)")
+    print(f"   physics (mj_step)                                    {us('physics')} (fastest)")
+    print(f"   PlantBatch rollout of {n} (the physics of the batch)   {us('rollout')}  {span('rollout')}")
+    print(f"   vector env, 1 thread                                 {us('vector 1')}  {span('vector 1')} (aim <= 1.5x), "
+          f"{1 / best['vector 1']:6.0f} env-steps/s")
+    print(f"   vector env, 2 threads (wall)                         {us('vector 2')}  {1 / best['vector 2']:6.0f} env-steps/s at best, "
+          f"{1 / max(samples['vector 2']):6.0f} at worst (aim >= 25000 on two cores)")
+    print(f"   vector env, random trajectories (resets included)    {us('vector random')}  {span('vector random')}")
+    print(f"   single env (DeltaTrackingEnv.step)                   {us('single')}  {span('single')}")
+    print(f"   vector env against the single env                    {speedup[0]:5.2f}-{speedup[-1]:5.2f}x its steps/s on 1 thread, "
+          f"{speedup2[0]:5.2f}-{speedup2[-1]:5.2f}x on 2 (aim >= 10x)")
+    print(f"   single env through gymnasium.make                    {us('made')}  {ratio_to['made'][0]:4.2f}-{ratio_to['made'][-1]:4.2f}x "
+          f"the loop step it wraps (aim <= 1.5x; the env alone {ratio_to['single'][0]:4.2f}-{ratio_to['single'][-1]:4.2f}x)")
+    print(f"   the same, action_space.sample() each step            {us('made sampled')}  (Gymnasium's Box.sample is the difference)")
+    print(f"   the loop step it wraps (simulate, T1, FOPID)         {us('loop')}  {span('loop')}")
     for vec in (one, two, randoms):
         vec.close()
 

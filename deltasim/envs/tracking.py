@@ -80,7 +80,7 @@ from deltasim.geometry import PAPER_GEOMETRY, DeltaGeometry
 from deltasim.names import Condition, Controller, DerivativeInput, GainsPreset, NameEnum, ParametersPreset, TrajectoryName
 from deltasim.plant import DeltaPlant, PlantVariant, variant_model
 from deltasim.scenarios import Scenario, compose, load_scenario
-from deltasim.simulate import CONTROL_PERIOD_S, TORQUE_LIMIT_NM, ClosedLoop, RunConfig, build_controller, plant_variant
+from deltasim.simulate import CONTROL_PERIOD_S, LOOP_CLOSURE_LIMIT_M, TORQUE_LIMIT_NM, ClosedLoop, RunConfig, build_controller, plant_variant
 from deltasim.trajectory import MAX_DURATION_S, JointReference, TrajectorySpec, joint_reference, resolve_trajectory, validate
 
 __all__ = ["DEFAULT_MAX_EPISODE_STEPS", "ENV_ID", "OBSERVATION_LAYOUT", "OBSERVATION_SIZE", "STOP_MARGIN_DEG", "ActionMode",
@@ -126,6 +126,10 @@ MAX_RENDER_SIDE_PX = 4096
 REFERENCE_CACHE = 32
 """Joint references kept per environment (one per segment start of a fixed trajectory)."""
 
+SCREEN_TORQUE_NM2 = (0.5 * TORQUE_LIMIT_NM) ** 2
+SCREEN_CLOSURE_M2 = (0.5 * LOOP_CLOSURE_LIMIT_M) ** 2
+"""A step's torque and loop rows below these (half their limits; the sum over loops bounds each
+loop's square) are inside the envelope: the loop's own check runs only past them."""
 _DEG2_PER_RAD2 = (180.0 / math.pi) ** 2
 _RESET_OPTIONS = ("trajectory",)
 
@@ -492,6 +496,8 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         self.observation_space = spaces.Box(self._obs_low.astype(o.dtype), self._obs_high.astype(o.dtype), dtype=o.dtype)
         self._dtype = o.dtype
         self._frame_skip = o.frame_skip
+        self._weights = o.weights_rad
+        self._finite = True
         self._low, self._high = -np.full(3, box), np.full(3, box)
         self._limit_squared = box * box
         self._scale = o.action_limit_nm if o.normalize_action else None
@@ -584,6 +590,7 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         self._record_step, self._step_failed = loop.recorder.record_step, loop.recorder.step_failed
         self._ref_alpha, self._ref_alpha_dot = reference.alpha_rad, reference.alpha_dot_rad_s
         self._alpha_v, self._alpha_dot_v = plant.alpha_view, plant.alpha_dot_view
+        self._data, self._free_rows, self._violation = plant.data, plant.free_constraint_rows, plant.loop_violation_view
         self._n, self._k, self._done = len(reference), 0, False
         self._reference_world = None
         self._measured, self._measured_dot = self._sense(0)
@@ -594,9 +601,11 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         return self._observation.copy(), info
 
     def _observe(self, observation: np.ndarray) -> np.ndarray:
-        """The observation as the space has it: within its bounds, finite, in its dtype."""
+        """The observation as the space has it: within its bounds, finite, in its dtype. Notes
+        whether it was finite (a state that is not is the next step's end)."""
+        self._finite = math.isfinite(observation @ observation)
         np.minimum(np.maximum(observation, self._obs_low, out=observation), self._obs_high, out=observation)  # np.clip, without its wrappers
-        if not math.isfinite(observation @ observation):  # a diverging state (the step that says so follows)
+        if not self._finite:  # a diverging state (the step that says so follows)
             np.nan_to_num(observation, copy=False, nan=0.0)
         return observation.astype(self._dtype)
 
@@ -638,7 +647,12 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         reason = None
         try:
             self._record_step(k, measured, measured_dot)
-            if self._step_failed(k):
+            # The loop's check of this step (`step_failed`) behind a screen of what is at hand: the
+            # torque, whether the state k seen was finite, MuJoCo's clock (a reset restarts it) and
+            # the loops' rows (while no joint is at a stop), each against half its limit.
+            data = self._data
+            if not (torque @ torque <= SCREEN_TORQUE_NM2 and self._finite and abs(data.time - (k + 1) * CONTROL_PERIOD_S) < 0.5 * CONTROL_PERIOD_S
+                    and data.nefc == self._free_rows and self._violation @ self._violation <= SCREEN_CLOSURE_M2) and self._step_failed(k):
                 self._recorder.finish_block(k + 1)  # raises the DivergenceError that says why
         except DivergenceError as exc:
             reason = str(exc)
@@ -656,7 +670,7 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         observation[6:] = self._obs_reference[k]
         self._observation = observation = self._observe(observation)
         e, e_dot = self._alpha_v - self._ref_alpha[k], self._alpha_dot_v - self._ref_alpha_dot[k]  # of the true state k
-        wq, wv, wt = self.options.weights_rad
+        wq, wv, wt = self._weights
         cost = wq * (e @ e) + wv * (e_dot @ e_dot) + wt * (torque @ torque)
         return observation, -float(cost) if cost <= self.max_step_cost else -self.max_step_cost, False, False, {"step": k}
 

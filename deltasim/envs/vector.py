@@ -38,6 +38,8 @@ from deltasim.envs.episodes import Episode, EpisodeSampler
 from deltasim.envs.tracking import (
     ENV_ID,
     OBSERVATION_SIZE,
+    SCREEN_CLOSURE_M2,
+    SCREEN_TORQUE_NM2,
     ActionMode,
     _fail,
     check_render,
@@ -52,7 +54,7 @@ from deltasim.lockstep import BatchActuators, BatchComputedTorque, BatchSensors
 from deltasim.metrics import performance_indexes_from_sums
 from deltasim.names import Controller
 from deltasim.plant import PlantBatch, PlantVariant
-from deltasim.simulate import CONTROL_PERIOD_S, LOOP_CLOSURE_LIMIT_M, TORQUE_LIMIT_NM, RunConfig, ctc_parameters, first_failure, plant_variant
+from deltasim.simulate import CONTROL_PERIOD_S, RunConfig, ctc_parameters, first_failure, plant_variant
 from deltasim.trajectory import TrajectorySpec, joint_reference
 
 __all__ = ["DeltaTrackingVectorEnv"]
@@ -65,8 +67,6 @@ _COLUMNS = 35
 """Per env and step, one row of its episode table: the observation's reference part (t, α, α̇,
 α̈, p, ṗ, p̈), the computed-torque terms R, φ, offset, the position and velocity noise, the
 disturbance. One gather per step reads every env's row."""
-_SCREEN_TORQUE_NM2 = (0.5 * TORQUE_LIMIT_NM) ** 2
-_SCREEN_CLOSURE_M2 = (0.5 * LOOP_CLOSURE_LIMIT_M) ** 2  # the sum over loops bounds each loop's square
 
 
 class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
@@ -389,7 +389,7 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
         gap = ends[..., :3] - ends[..., 3:]
         closure_m2 = np.einsum("ijk,ijk->i", gap, gap)
         torque_nm2 = np.einsum("ij,ij->i", torque, torque)
-        suspect = stepped & ~((torque_nm2 <= _SCREEN_TORQUE_NM2) & (closure_m2 <= _SCREEN_CLOSURE_M2) & np.isfinite(alpha).all(axis=1)
+        suspect = stepped & ~((torque_nm2 <= SCREEN_TORQUE_NM2) & (closure_m2 <= SCREEN_CLOSURE_M2) & np.isfinite(alpha).all(axis=1)
                               & plants.time_ok)
         for i in np.flatnonzero(suspect):
             closure_mm = np.sqrt(np.max(np.einsum("jk,jk->j", gap[i], gap[i]))) * 1e3
