@@ -664,11 +664,7 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         if reason is not None or k == self._n:
             return self._last_step(k, torque, reason)
         measured, measured_dot = self._measured, self._measured_dot = self._sense(k)
-        observation = np.empty(OBSERVATION_SIZE)
-        observation[:3] = measured
-        observation[3:6] = measured_dot
-        observation[6:] = self._obs_reference[k]
-        self._observation = observation = self._observe(observation)
+        self._observation = observation = self._observe(np.concatenate((measured, measured_dot, self._obs_reference[k])))
         e, e_dot = self._alpha_v - self._ref_alpha[k], self._alpha_dot_v - self._ref_alpha_dot[k]  # of the true state k
         wq, wv, wt = self._weights
         cost = wq * (e @ e) + wv * (e_dot @ e_dot) + wt * (torque @ torque)
