@@ -351,7 +351,8 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
         reward 0) under the clipped actions `a`: (rewards, terminated, truncated at the trajectory's
         end, {env: reason})."""
         n_envs, o = self.num_envs, self.options
-        a = a.copy()
+        if self.frame_skip > 1:  # the step's action is used again
+            a = a.copy()
         if math.isfinite(float(a.sum())):  # the usual step: every action finite
             bad_action = self._none
         else:
@@ -483,10 +484,14 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
         """(N, 9) True where a shoulder (α outside its range) or a ball joint (beyond its cone) is at
         its stop in state k; None when none is."""
         shoulders = (alpha < self._shoulder_low) | (alpha > self._shoulder_high)
+        w = qpos.take(self._ball_quat[::4], axis=1)  # the balls' quaternions' scalar parts (N, 6)
+        w *= w
+        # MuJoCo keeps the quaternions unit (to rounding), so a ball whose w² clears cos²(cone/2) by
+        # 1e-9 is inside its cone: the exact test (with |q|²) runs only when one comes near.
+        if not (shoulders.any() or (w < self._ball_cos2 * (1.0 + 1e-9)).any()):
+            return None
         q = qpos.take(self._ball_quat, axis=1).reshape(len(qpos), -1, 4)  # (N, 6, 4)
         balls = np.square(q[..., 0]) < self._ball_cos2 * np.einsum("...i,...i", q, q)
-        if not (shoulders.any() or balls.any()):
-            return None
         return np.concatenate((shoulders, balls), axis=1)
 
     def _add_sums(self, counted: np.ndarray, rows: np.ndarray, alpha: np.ndarray, alpha_dot: np.ndarray, applied: np.ndarray,
