@@ -240,6 +240,7 @@ def test_sb3_drives_the_vector_env_through_its_vecenv_adapter():
         obs, rewards, dones, infos = venv.step_wait()
         twin_obs, twin_rewards, terminated, truncated, twin_info = twin.step(actions)
         np.testing.assert_array_equal(obs, twin_obs)
+        np.testing.assert_array_equal(rewards, twin_rewards.astype(np.float32))
         np.testing.assert_array_equal(dones, terminated | truncated)
         for i in np.flatnonzero(dones):
             np.testing.assert_array_equal(infos[i]["terminal_observation"], twin_info["final_obs"][i])
