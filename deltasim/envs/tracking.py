@@ -590,7 +590,7 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         self._record_step, self._step_failed = loop.recorder.record_step, loop.recorder.step_failed
         self._ref_alpha, self._ref_alpha_dot = reference.alpha_rad, reference.alpha_dot_rad_s
         self._alpha_v, self._alpha_dot_v = plant.alpha_view, plant.alpha_dot_view
-        self._data, self._free_rows, self._violation = plant.data, plant.free_constraint_rows, plant.loop_violation_view
+        self._loop_rows = plant.loop_rows
         self._n, self._k, self._done = len(reference), 0, False
         self._reference_world = None
         self._measured, self._measured_dot = self._sense(0)
@@ -650,9 +650,9 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
             # The loop's check of this step (`step_failed`) behind a screen of what is at hand: the
             # torque, whether the state k seen was finite, MuJoCo's clock (a reset restarts it) and
             # the loops' rows (while no joint is at a stop), each against half its limit.
-            data = self._data
-            if not (torque @ torque <= SCREEN_TORQUE_NM2 and self._finite and abs(data.time - (k + 1) * CONTROL_PERIOD_S) < 0.5 * CONTROL_PERIOD_S
-                    and data.nefc == self._free_rows and self._violation @ self._violation <= SCREEN_CLOSURE_M2) and self._step_failed(k):
+            violation, _, moved = self._loop_rows()
+            if not (torque @ torque <= SCREEN_TORQUE_NM2 and self._finite and not moved and violation @ violation <= SCREEN_CLOSURE_M2
+                    and abs(self.plant.time_s - (k + 1) * CONTROL_PERIOD_S) < 0.5 * CONTROL_PERIOD_S) and self._step_failed(k):
                 self._recorder.finish_block(k + 1)  # raises the DivergenceError that says why
         except DivergenceError as exc:
             reason = str(exc)
