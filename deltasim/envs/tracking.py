@@ -499,7 +499,7 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         self._weights = o.weights_rad
         self._finite = True
         self._low, self._high = -np.full(3, box), np.full(3, box)
-        self._limit_squared = box * box
+        self._limit_nm_squared = o.action_limit_nm**2
         self._scale = o.action_limit_nm if o.normalize_action else None
         self._references: OrderedDict[TrajectorySpec, tuple[JointReference, np.ndarray]] = OrderedDict()
         self._renderer: Any = None
@@ -600,10 +600,10 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
             info["randomized"] = dict(episode.randomized)
         return self._observation.copy(), info
 
-    def _observe(self, observation: np.ndarray) -> np.ndarray:
+    def _observe(self, observation: np.ndarray, finite: bool | None = None) -> np.ndarray:
         """The observation as the space has it: within its bounds, finite, in its dtype. Notes
-        whether it was finite (a state that is not is the next step's end)."""
-        self._finite = math.isfinite(observation @ observation)
+        whether it was finite (`finite`, if known; a state that is not is the next step's end)."""
+        self._finite = math.isfinite(observation @ observation) if finite is None else finite
         np.minimum(np.maximum(observation, self._obs_low, out=observation), self._obs_high, out=observation)  # np.clip, without its wrappers
         if not self._finite:  # a diverging state (the step that says so follows)
             np.nan_to_num(observation, copy=False, nan=0.0)
@@ -627,16 +627,15 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         if self._done:
             raise gymnasium.error.ResetNeeded(f"{ENV_ID}: the episode has ended (or not begun): call reset()")
         k = self._k
-        a = np.asarray(action, dtype=float)
+        a = np.asarray(action, dtype=float) if self._scale is None else np.multiply(action, self._scale, dtype=float)  # N·m
         if a.shape != (3,):
             raise ConfigError(f"{ENV_ID}: an action is three torques (N·m), got shape {a.shape}")
-        if not a @ a <= self._limit_squared:  # perhaps outside the box (no component can be inside this), or not finite
-            a = np.minimum(np.maximum(a, self._low), self._high)
-            if not math.isfinite(a @ a):
-                return self._end_without_step(k, f"action {np.array2string(a, precision=4)} is not finite at step {k} "
+        if not a @ a <= self._limit_nm_squared:  # perhaps outside the box (no component can be inside this), or not finite
+            u = np.minimum(np.maximum(np.asarray(action, dtype=float), self._low), self._high)  # in the action's units
+            if not math.isfinite(u @ u):
+                return self._end_without_step(k, f"action {np.array2string(u, precision=4)} is not finite at step {k} "
                                                  f"(t = {k * CONTROL_PERIOD_S:.3f} s)")
-        if self._scale is not None:
-            a = a * self._scale
+            a = u if self._scale is None else u * self._scale
         measured, measured_dot = self._measured, self._measured_dot
         if self._ctc is None:
             torque = a
@@ -644,6 +643,7 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
             torque = self._ctc(k, measured, measured_dot)
             torque += a
         self._act(k, torque)
+        torque2 = torque @ torque
         reason = None
         try:
             self._record_step(k, measured, measured_dot)
@@ -651,7 +651,7 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
             # torque, whether the state k seen was finite, MuJoCo's clock (a reset restarts it) and
             # the loops' rows (while no joint is at a stop), each against half its limit.
             violation, _, moved = self._loop_rows()
-            if not (torque @ torque <= SCREEN_TORQUE_NM2 and self._finite and not moved and violation @ violation <= SCREEN_CLOSURE_M2
+            if not (torque2 <= SCREEN_TORQUE_NM2 and self._finite and not moved and violation @ violation <= SCREEN_CLOSURE_M2
                     and abs(self.plant.time_s - (k + 1) * CONTROL_PERIOD_S) < 0.5 * CONTROL_PERIOD_S) and self._step_failed(k):
                 self._recorder.finish_block(k + 1)  # raises the DivergenceError that says why
         except DivergenceError as exc:
@@ -663,11 +663,13 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         self._k = k
         if reason is not None or k == self._n:
             return self._last_step(k, torque, reason)
-        measured, measured_dot = self._measured, self._measured_dot = self._sense(k)
-        self._observation = observation = self._observe(np.concatenate((measured, measured_dot, self._obs_reference[k])))
         e, e_dot = self._alpha_v - self._ref_alpha[k], self._alpha_dot_v - self._ref_alpha_dot[k]  # of the true state k
+        ee, ed = e @ e, e_dot @ e_dot
+        measured, measured_dot = self._measured, self._measured_dot = self._sense(k)
+        # A finite true state measures finite (noise, encoder, differences of finite numbers).
+        self._observation = observation = self._observe(np.concatenate((measured, measured_dot, self._obs_reference[k])), math.isfinite(ee + ed))
         wq, wv, wt = self._weights
-        cost = wq * (e @ e) + wv * (e_dot @ e_dot) + wt * (torque @ torque)
+        cost = wq * ee + wv * ed + wt * torque2
         return observation, -float(cost) if cost <= self.max_step_cost else -self.max_step_cost, False, False, {"step": k}
 
     @np.errstate(over="ignore", invalid="ignore")  # a diverging state's inf/NaN are why the episode ends
