@@ -118,6 +118,7 @@ def test_registered_with_gymnasium():
     env.close()
 
 
+@pytest.mark.slow(8)
 def test_episodes_are_segments_cut_at_max_episode_steps():
     """Default episodes: from a waypoint drawn per episode, at rest there, 3 s at most (the FOPID tracking)."""
     env = gym.make(ENV_ID, trajectory="T1", action="residual")
