@@ -38,21 +38,27 @@ Prints:
     without and with ``--live`` (no client; a Foxglove WebSocket client in another process
     subscribed to every channel), per control step against raw mj_step measured before and after,
     alternated --live-repeat times (needs the live extra).
-14. with --only-replay: reading a long log (a run of --replay-s seconds, written first): the whole
-    log in memory (`read_run`, what ``replay --info`` and ``--metrics`` did) against its summary
-    and index alone (`read_log_summary`, ``--info``) and a chunk-at-a-time pass
-    (`indexes_from_log_file`, ``--metrics``); wall time per logged step against raw mj_step, and
-    the peak resident memory of a fresh process doing each.
-
 13. motor sizing by inverse dynamics (``deltasim torques``, `deltasim.inverse_dynamics`): the
     shoulder torques along --traj at 1 ms (MuJoCo's coefficients at knots every 20 mm of travel,
     and MuJoCo at every sample), real-time factor and cost per 1 ms of motion as a fraction of one
     raw mj_step, the two measured alternately (best of --torques-repeat); the motion's sampling
     (the joint reference) and the analytic model's torques apart. --only-torques: this section alone.
+14. with --only-replay: reading a long log (a run of --replay-s seconds, written first): the whole
+    log in memory (`read_run`, what ``replay --info`` and ``--metrics`` did) against its summary
+    and index alone (`read_log_summary`, ``--info``) and a chunk-at-a-time pass
+    (`indexes_from_log_file`, ``--metrics``); wall time per logged step against raw mj_step, and
+    the peak resident memory of a fresh process doing each.
+15. the vector environment (``gymnasium.make_vec("deltasim/DeltaTracking-v0", num_envs=N)``, the
+    rl extra) per env-step against raw mj_step and the batch's own rollout, measured in turn:
+    N = --vector-envs (64) on one thread and on two, against the single env (``DeltaTrackingEnv``
+    and through ``gymnasium.make``'s wrappers) and the loop step it wraps, with the built-in FOPID
+    under a zero residual on T1's segments (the registered defaults), and with random trajectories
+    (their resets included). ``--only-env`` runs sections 8 and 15 alone.
 
 Usage: python scripts/bench.py [--traj T1] [--ctrl fopid] [--repeat 3] [--process-repeat 5] [--batch] [--jobs 2] [--env-repeat 5] [--no-fmu] [--only-fmu]
                                [--dask] [--dask-samples 16] [--dask-chunk 4] [--dask-repeat 3] [--only-dask] [--campaign]
                                [--live] [--only-live] [--live-repeat 3] [--only-torques] [--torques-repeat 7] [--only-replay] [--replay-s 120]
+                               [--only-env] [--vector-envs 64] [--vector-repeat 3]
 """
 
 from __future__ import annotations
@@ -321,7 +327,7 @@ def user_controller_and_env(repeat: int) -> None:
         print(f"   loop around a constant plug-in {trivial * 1e6:6.1f} us = {trivial / physics:4.2f}x physics "
               f"(adds {(trivial - physics) * 1e6:5.1f} us); env.step skipped: no gymnasium (pip install 'deltasim[rl]')")
         return
-    env = DeltaTrackingEnv(trajectory=hold)
+    env = DeltaTrackingEnv(trajectory=hold, normalize_action=False)  # torques in N·m
     physics, trivial, env_constant = alternate(repeat, lambda: (raw_physics(0.0, 8000) * 8000, 8000), lambda: loop_runs(constant, runs),
                                                lambda: env_episodes(env, holding, runs))
     print(f"   physics (mj_step)                             {physics * 1e6:6.1f} us  1.00x")
@@ -330,8 +336,8 @@ def user_controller_and_env(repeat: int) -> None:
     print(f"   env.step, the same constant as torque action  {env_constant * 1e6:6.1f} us  {env_constant / physics:4.2f}x physics, "
           f"{env_constant / trivial:4.2f}x that loop step (aim <= 2x)")
     fopid = RunConfig(named_trajectory(TrajectoryName.T1), Controller.FOPID.value)
-    residual = DeltaTrackingEnv(trajectory=TrajectoryName.T1.value, action="residual")
-    made = gymnasium.make("deltasim/DeltaTracking-v0", trajectory=TrajectoryName.T1.value, action="residual")
+    residual = DeltaTrackingEnv(trajectory=TrajectoryName.T1.value, action="residual", episode_start="start")  # all of T1
+    made = gymnasium.make("deltasim/DeltaTracking-v0", trajectory=TrajectoryName.T1.value, action="residual", episode_start="start")
     zero = np.zeros(3)
     loop_fopid, env_fopid, env_made = alternate(repeat, lambda: loop_runs(fopid, 1), lambda: env_episodes(residual, zero, 1),
                                                 lambda: env_episodes(made, zero, 1))
@@ -339,6 +345,134 @@ def user_controller_and_env(repeat: int) -> None:
     print(f"   env.step, T1, zero residual on that FOPID     {env_fopid * 1e6:6.1f} us  {env_fopid / physics:4.2f}x physics, "
           f"{env_fopid / loop_fopid:4.2f}x the loop step (aim <= 2x)")
     print(f"   the same through gymnasium.make's wrappers    {env_made * 1e6:6.1f} us  {env_made / loop_fopid:4.2f}x the loop step")
+
+
+def _vector_steps(vec, steps: int) -> tuple[float, int]:
+    """Seconds of `steps` vector-env steps under zero actions (autoresets included), and the env-steps."""
+    zero = np.zeros(vec.action_space.shape, dtype=vec.action_space.dtype)
+    step = vec.step
+    start = time.perf_counter()
+    for _ in range(steps):
+        step(zero)
+    return time.perf_counter() - start, steps * vec.num_envs
+
+
+def _single_steps(env, steps: int, sample: bool = False) -> tuple[float, int]:
+    """Seconds of `steps` single-env steps under zero actions (or `action_space.sample()`), resets outside the timing."""
+    zero = np.zeros(env.action_space.shape, dtype=env.action_space.dtype)
+    elapsed, done = 0.0, 0
+    env.reset(seed=done)
+    while done < steps:
+        start = time.perf_counter()
+        for _ in range(500):
+            _, _, terminated, truncated, _ = env.step(env.action_space.sample() * 0.0 if sample else zero)
+            done += 1
+            if terminated or truncated:
+                break
+        elapsed += time.perf_counter() - start
+        if terminated or truncated:
+            env.reset()
+    return elapsed, done
+
+
+def _rollout_steps(n: int, steps: int) -> tuple[float, int]:
+    """Seconds of `steps` PlantBatch steps of n robots at rest near home (the batch's physics floor)."""
+    from deltasim.geometry import PAPER_GEOMETRY
+    from deltasim.plant import PlantBatch, PlantVariant
+
+    plants = PlantBatch(PAPER_GEOMETRY, None, [PlantVariant()] * n, 1)
+    hold = np.tile(plants.base.holding_torque_nm(np.array([0.0, 0.0, 0.36])), (n, 1))
+    elapsed = 0.0
+    for _ in range(steps // 250):
+        plants.reset(np.array([0.0, 0.0, 0.36]))
+        start = time.perf_counter()
+        for _ in range(250):
+            plants.step(hold)
+        elapsed += time.perf_counter() - start
+    return elapsed, (steps // 250) * 250 * n
+
+
+def vector_env_section(n: int, repeat: int) -> None:
+    """Section 12: the vector env against raw physics, its rollout, the single env and the loop step."""
+    try:
+        import gymnasium
+
+        import deltasim.envs  # noqa: F401  (registers the id)
+        from deltasim.envs import DeltaTrackingEnv
+    except ImportError:
+        print("\n15. the vector environment: skipped (pip install 'deltasim[rl]')")
+        return
+    from deltasim.simulate import RunConfig
+    from deltasim.trajectory import named_trajectory
+
+    env_id = "deltasim/DeltaTracking-v0"
+    options = dict(action="residual")  # the registered defaults otherwise: T1's segments, 3 s episodes
+    one = gymnasium.make_vec(env_id, num_envs=n, threads=1, **options)
+    two = gymnasium.make_vec(env_id, num_envs=n, threads=2, **options)
+    randoms = gymnasium.make_vec(env_id, num_envs=n, threads=1, trajectory="random", **options)
+    for vec in (one, two, randoms):
+        vec.reset(seed=0)
+    single = DeltaTrackingEnv(**options)
+    made = gymnasium.make(env_id, **options)
+    vector_steps = 300  # x n env-steps per measurement
+    fopid = RunConfig(named_trajectory(TrajectoryName.T1), Controller.FOPID.value)
+    measures = {
+        "physics": lambda: (raw_physics(0.0, 5000) * 5000, 5000),
+        "rollout": lambda: _rollout_steps(n, 500),
+        "vector 1": lambda: _vector_steps(one, vector_steps),
+        "vector 2": lambda: _vector_steps(two, vector_steps),
+        "vector random": lambda: _vector_steps(randoms, 3 * vector_steps),
+        "single": lambda: _single_steps(single, 5000),
+        "made": lambda: _single_steps(made, 5000),
+        "made sampled": lambda: _single_steps(made, 2000, sample=True),
+        "loop": lambda: loop_runs(fopid, 1),
+    }
+    # In turn, each measurement between two of raw physics: the ratios are taken against the physics
+    # measured just before and after it (the machine's load drifts within seconds), per round.
+    samples: dict[str, list[float]] = {name: [] for name in measures}
+    ratios: dict[str, list[float]] = {name: [] for name in measures}
+    physics_of = measures.pop("physics")
+    for _ in range(repeat):
+        before = physics_of()
+        for name, measure in measures.items():
+            seconds, steps = measure()
+            after = physics_of()
+            physics_now = 0.5 * (before[0] / before[1] + after[0] / after[1])
+            samples[name].append(seconds / steps)
+            ratios[name].append(seconds / steps / physics_now)
+            samples["physics"].append(physics_now)
+            before = after
+    best = {name: min(values) for name, values in samples.items()}
+
+    def span(name: str) -> str:
+        values = sorted(ratios[name])
+        return f"{values[0]:4.2f}-{values[-1]:4.2f}x physics (median {values[len(values) // 2]:4.2f}x)"
+
+    def us(name: str) -> str:
+        return f"{best[name] * 1e6:6.2f} us"
+
+    ratio_to = {name: sorted(a / b for a, b in zip(samples[name], samples[other])) for name, other in
+                (("made", "loop"), ("single", "loop"))}
+    speedup = sorted(a / b for a, b in zip(samples["single"], samples["vector 1"]))
+    speedup2 = sorted(a / b for a, b in zip(samples["single"], samples["vector 2"]))
+    print(f"\n15. the vector environment, N = {n}, zero residual on the built-in FOPID, T1's segments (per env-step; "
+          f"ratios to the raw physics measured just before and after, over {repeat} rounds: the machine is shared)")
+    print(f"   physics (mj_step)                                    {us('physics')} (fastest)")
+    print(f"   PlantBatch rollout of {n} (the physics of the batch)   {us('rollout')}  {span('rollout')}")
+    print(f"   vector env, 1 thread                                 {us('vector 1')}  {span('vector 1')} (aim <= 1.5x), "
+          f"{1 / best['vector 1']:6.0f} env-steps/s")
+    print(f"   vector env, 2 threads (wall)                         {us('vector 2')}  {1 / best['vector 2']:6.0f} env-steps/s at best, "
+          f"{1 / max(samples['vector 2']):6.0f} at worst (aim >= 25000 on two cores)")
+    print(f"   vector env, random trajectories (resets included)    {us('vector random')}  {span('vector random')}")
+    print(f"   single env (DeltaTrackingEnv.step)                   {us('single')}  {span('single')}")
+    print(f"   vector env against the single env                    {speedup[0]:5.2f}-{speedup[-1]:5.2f}x its steps/s on 1 thread, "
+          f"{speedup2[0]:5.2f}-{speedup2[-1]:5.2f}x on 2 (aim >= 10x)")
+    print(f"   single env through gymnasium.make                    {us('made')}  {ratio_to['made'][0]:4.2f}-{ratio_to['made'][-1]:4.2f}x "
+          f"the loop step it wraps (aim <= 1.5x; the env alone {ratio_to['single'][0]:4.2f}-{ratio_to['single'][-1]:4.2f}x)")
+    print(f"   the same, action_space.sample() each step            {us('made sampled')}  (Gymnasium's Box.sample is the difference)")
+    print(f"   the loop step it wraps (simulate, T1, FOPID)         {us('loop')}  {span('loop')}")
+    for vec in (one, two, randoms):
+        vec.close()
 
 
 def _fopid(step_s: float, reference):
@@ -806,6 +940,9 @@ def main() -> None:
     parser.add_argument("--torques-repeat", type=int, default=7, help="alternated measurements in section 13 (best kept)")
     parser.add_argument("--only-replay", action="store_true", help="only section 14 (reading a long log)")
     parser.add_argument("--replay-s", type=float, default=120.0, help="length of the section-14 run, s (default %(default)s)")
+    parser.add_argument("--only-env", action="store_true", help="only sections 8 and 15 (the environments)")
+    parser.add_argument("--vector-envs", type=int, default=64, help="robots in the section-15 vector env (default %(default)s)")
+    parser.add_argument("--vector-repeat", type=int, default=3, help="alternated measurements in section 15 (best and worst shown)")
     args = parser.parse_args()
     if args.only_live:
         live_section(args.traj, args.ctrl, max(1, args.live_repeat))
@@ -818,6 +955,10 @@ def main() -> None:
         return
     if args.only_replay:
         replay_section(args.replay_s)
+        return
+    if args.only_env:
+        user_controller_and_env(max(1, args.env_repeat))
+        vector_env_section(args.vector_envs, max(1, args.vector_repeat))
         return
     if args.only_dask:
         print_dask_overhead(args.jobs, args.dask_samples, args.dask_chunk, args.dask_repeat)
@@ -869,6 +1010,7 @@ def main() -> None:
 
     lockstep_section(physics, args.lockstep_samples)
     user_controller_and_env(max(1, args.env_repeat))
+    vector_env_section(args.vector_envs, max(1, args.vector_repeat))
 
     if not args.no_fmu:
         fmu_section(args.traj, args.repeat)
