@@ -2,8 +2,8 @@
 
 One room per step: `drive` (what a drive provides), `model` (filtered data, observation matrix,
 excitation), `instruments` (the identified model simulated in closed loop), `estimators` (RLS,
-LS, WLS, IV), `procedure` (`identify`), `report`. The names below are importable from
-`deltasim.identification`.
+LS, WLS, IV), `procedure` (`identify`), `report`. The names listed below are importable from
+`deltasim.identification`, each room imported when first needed (`deltasim.lazy`).
 
 Only what a real drive provides is used: the measured joint angles (``/state.alpha_measured_rad``),
 the measured joint velocity when the log's metadata says the robot has a velocity sensor
@@ -65,68 +65,16 @@ IEEE TCST 22 (2014) 132-145.
 """
 
 
-from deltasim.differentiation import IdentificationFilter
-from deltasim.identification.drive import ClosedLoop, DriveLog, drive_log, read_drive_log
-from deltasim.identification.estimators import (
-    POORLY_EXCITED_PERCENT,
-    LeastSquaresResult,
-    RLSResult,
-    batch_least_squares,
-    group_weights,
-    instrumental_variables,
-    poorly_excited,
-    recursive_least_squares,
-)
-from deltasim.identification.instruments import SimulatedRun, instruments, simulate_model
-from deltasim.identification.model import (
-    SCALED_CONDITION_WARNING,
-    IdentificationData,
-    Observation,
-    check_excitation,
-    condition_number,
-    identification_data,
-    load_identification_data,
-    make_model,
-    observe,
-    stack,
-)
-from deltasim.identification.procedure import IdentificationResult, identify, nrmse, write_parameter_file
-from deltasim.identification.report import PAPER_TABLE2, PAPER_TABLE3, format_estimates, format_nrmse, plot_predictions
+from deltasim.lazy import lazy_exports
 
-__all__ = [
-    "PAPER_TABLE2",
-    "PAPER_TABLE3",
-    "POORLY_EXCITED_PERCENT",
-    "SCALED_CONDITION_WARNING",
-    "ClosedLoop",
-    "DriveLog",
-    "IdentificationData",
-    "IdentificationFilter",
-    "IdentificationResult",
-    "LeastSquaresResult",
-    "Observation",
-    "RLSResult",
-    "SimulatedRun",
-    "batch_least_squares",
-    "check_excitation",
-    "condition_number",
-    "drive_log",
-    "format_estimates",
-    "format_nrmse",
-    "group_weights",
-    "identification_data",
-    "identify",
-    "instrumental_variables",
-    "instruments",
-    "load_identification_data",
-    "make_model",
-    "nrmse",
-    "observe",
-    "plot_predictions",
-    "poorly_excited",
-    "read_drive_log",
-    "recursive_least_squares",
-    "simulate_model",
-    "stack",
-    "write_parameter_file",
-]
+__getattr__, __dir__, __all__ = lazy_exports(__name__, {
+    "drive": ("ClosedLoop", "DriveLog", "drive_log", "read_drive_log"),
+    "estimators": ("POORLY_EXCITED_PERCENT", "LeastSquaresResult", "RLSResult", "batch_least_squares", "group_weights",
+                   "instrumental_variables", "poorly_excited", "recursive_least_squares"),
+    "instruments": ("SimulatedRun", "instruments", "simulate_model"),
+    "model": ("SCALED_CONDITION_WARNING", "IdentificationData", "Observation", "check_excitation", "condition_number",
+              "identification_data", "load_identification_data", "make_model", "observe", "stack"),
+    "procedure": ("IdentificationResult", "identify", "nrmse", "write_parameter_file"),
+    "report": ("PAPER_TABLE2", "PAPER_TABLE3", "format_estimates", "format_nrmse", "plot_predictions"),
+    "deltasim.differentiation": ("IdentificationFilter",),
+})

@@ -10,45 +10,20 @@ each:
 - `deltasim.logs.writer`: `RunLogWriter`, on the 1 kHz loop's critical path;
 - `deltasim.logs.reader`: `read_run` and friends, streaming and bounded.
 
-The names below are importable from `deltasim.logs`.
+The names listed below are importable from `deltasim.logs`, each room imported when first needed
+(`deltasim.lazy`).
 
 References
 ----------
 MCAP format specification, https://mcap.dev/spec
 """
 
-from deltasim.logs.format import CHANNEL_SCHEMAS, EVENTS_TOPIC, METADATA_NAME, METADATA_TOPIC, STATUS_NAME
-from deltasim.logs.reader import (
-    MAX_RECORD_BYTES,
-    LogSummary,
-    RunLog,
-    fold_steps,
-    list_channels,
-    read_channel,
-    read_log_summary,
-    read_metadata,
-    read_run,
-)
-from deltasim.logs.writer import RunLogWriter
-from deltasim.record import CONTROL_TOPIC, REFERENCE_TOPIC, STATE_TOPIC
+from deltasim.lazy import lazy_exports
 
-__all__ = [
-    "CHANNEL_SCHEMAS",
-    "CONTROL_TOPIC",
-    "EVENTS_TOPIC",
-    "MAX_RECORD_BYTES",
-    "METADATA_NAME",
-    "METADATA_TOPIC",
-    "REFERENCE_TOPIC",
-    "STATE_TOPIC",
-    "STATUS_NAME",
-    "LogSummary",
-    "RunLog",
-    "RunLogWriter",
-    "fold_steps",
-    "list_channels",
-    "read_channel",
-    "read_log_summary",
-    "read_metadata",
-    "read_run",
-]
+__getattr__, __dir__, __all__ = lazy_exports(__name__, {
+    "format": ("CHANNEL_SCHEMAS", "EVENTS_TOPIC", "METADATA_NAME", "METADATA_TOPIC", "STATUS_NAME"),
+    "reader": ("MAX_RECORD_BYTES", "LogSummary", "RunLog", "fold_steps", "list_channels", "read_channel", "read_log_summary",
+               "read_metadata", "read_run"),
+    "writer": ("RunLogWriter",),
+    "deltasim.record": ("CONTROL_TOPIC", "REFERENCE_TOPIC", "STATE_TOPIC"),
+})

@@ -21,52 +21,18 @@ One room per concept:
 - `deltasim.robot.readme`: the folder's README;
 - `deltasim.robot.folder`: reading a folder back at run time, the robot of a logged run.
 
-The names below are importable from `deltasim.robot`; the library's own modules import them from
-their rooms.
+The names listed below are importable from `deltasim.robot`, each room imported when one of its
+names is first asked for (`deltasim.lazy`); the library's own modules import them from their rooms.
 """
 
-from deltasim.robot.build import WrittenRobot, build_robot_files, write_robot_folder
-from deltasim.robot.checks import ball_angles_deg, validate_geometry
-from deltasim.robot.description import DESCRIPTION_FORMAT, RobotDescription, authors_description, description_from_document, load_description
-from deltasim.robot.folder import (
-    FOLDER_FORMAT,
-    IDENTITY_FILE,
-    README_FILE,
-    RobotFolder,
-    identity_hash,
-    is_authors_robot,
-    load_robot_folder,
-    robot_folder,
-    robot_of_run,
-)
-from deltasim.robot.readme import HoldingTorque, readme_text
-from deltasim.robot.workspace import SingularPose, WorkspaceEnvelope, axis_range_m, derived_home_m, workspace_envelope
+from deltasim.lazy import lazy_exports
 
-__all__ = [
-    "DESCRIPTION_FORMAT",
-    "FOLDER_FORMAT",
-    "IDENTITY_FILE",
-    "README_FILE",
-    "HoldingTorque",
-    "RobotDescription",
-    "RobotFolder",
-    "SingularPose",
-    "WorkspaceEnvelope",
-    "WrittenRobot",
-    "authors_description",
-    "axis_range_m",
-    "ball_angles_deg",
-    "build_robot_files",
-    "derived_home_m",
-    "description_from_document",
-    "identity_hash",
-    "is_authors_robot",
-    "load_description",
-    "load_robot_folder",
-    "readme_text",
-    "robot_folder",
-    "robot_of_run",
-    "validate_geometry",
-    "workspace_envelope",
-    "write_robot_folder",
-]
+__getattr__, __dir__, __all__ = lazy_exports(__name__, {
+    "build": ("WrittenRobot", "build_robot_files", "write_robot_folder"),
+    "checks": ("ball_angles_deg", "validate_geometry"),
+    "description": ("DESCRIPTION_FORMAT", "RobotDescription", "authors_description", "description_from_document", "load_description"),
+    "folder": ("FOLDER_FORMAT", "IDENTITY_FILE", "README_FILE", "RobotFolder", "identity_hash", "is_authors_robot", "load_robot_folder",
+               "robot_folder", "robot_of_run"),
+    "readme": ("HoldingTorque", "readme_text"),
+    "workspace": ("SingularPose", "WorkspaceEnvelope", "axis_range_m", "derived_home_m", "workspace_envelope"),
+})
