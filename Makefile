@@ -18,7 +18,7 @@ run: $(STAMP)
 
 # The README's test command: style and types (configured in pyproject.toml), then the suite.
 test: lint
-	MUJOCO_GL=egl $(BIN)/python -m pytest
+	MUJOCO_GL=egl $(BIN)/python -m pytest -n 2 --dist loadfile
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
@@ -46,7 +46,7 @@ constraints:
 	$(CONSTRAINTS_VENV)/bin/pip install --quiet -e '.[$(EXTRAS)]'
 	$(CONSTRAINTS_VENV)/bin/ruff check .
 	$(CONSTRAINTS_VENV)/bin/mypy
-	MUJOCO_GL=egl $(CONSTRAINTS_VENV)/bin/python -m pytest
+	MUJOCO_GL=egl $(CONSTRAINTS_VENV)/bin/python -m pytest -n 2 --dist loadfile
 	{ grep '^#' constraints.txt; $(CONSTRAINTS_VENV)/bin/pip freeze --all --exclude-editable --exclude pip | sort -f -t= -k1,1; } > .constraints.txt.tmp
 	mv .constraints.txt.tmp constraints.txt
 	rm -rf $(CONSTRAINTS_VENV)
