@@ -259,7 +259,8 @@ class _Recorder:
         n = len(record)
         self.plant, self.record, self.log, self.progress = plant, record, log, progress
         self._pose = pose
-        self._violation = np.empty((n, plant.loop_violation_view.size))
+        self.loop_violation = np.empty((n, plant.loop_violation_view.size))
+        """The loops' constraint violations (m) of every recorded step, as MuJoCo computed them."""
         self._force = np.empty((n, plant.loop_force_view.size))
         self._loop_rows = plant.loop_rows
         self._warned = plant.warning_counts_view.any  # MuJoCo changed the simulation by itself (`DeltaPlant.stopping_warning`)
@@ -275,12 +276,13 @@ class _Recorder:
         self.block_start = 0
         self.steps = 0
 
-    def record_step(self, k: int, measured: np.ndarray, measured_dot: np.ndarray) -> None:
-        """Step k's measurement and what MuJoCo computed for the state of step k while stepping."""
+    def record_step(self, k: int, measured: np.ndarray, measured_dot: np.ndarray) -> bool:
+        """Step k's measurement and what MuJoCo computed for the state of step k while stepping
+        (the loops' rows in ``loop_violation[k]``); True when a joint is at or has left a stop."""
         if self._keep_measurement:
             self._measured[k] = measured
             self._measured_dot[k] = measured_dot
-        self._violation[k], self._force[k], moved = self._loop_rows()
+        self.loop_violation[k], self._force[k], moved = self._loop_rows()
         if k % self.pose_every == 0:
             self._xpos_rows[k // self.pose_every] = self._xpos_v
             self._xquat_rows[k // self.pose_every] = self._xquat_v
@@ -288,6 +290,7 @@ class _Recorder:
             self._note_stops(k)
         if k + 1 - self.block_start >= BLOCK_STEPS:
             self.finish_block(k + 1)
+        return moved
 
     def step_failed(self, k: int) -> bool:
         """True when recorded step k is outside the envelope `finish_block` checks (its state, its
@@ -297,13 +300,13 @@ class _Recorder:
         One step's `first_failure`, behind a screen that settles the usual case with three dot
         products: each bound's square at half the limit, so a step the screen passes is inside.
         """
-        r, v = self.record, self._violation[k]
+        r, v = self.record, self.loop_violation[k]
         torque, alpha = r.torque_nm[k], r.alpha_rad[k]
         if (torque @ torque <= _SCREEN_TORQUE_NM2 and v @ v <= _SCREEN_CLOSURE_M2 and math.isfinite(alpha @ alpha)
                 and not self._warned()):
             return False
         row = slice(k, k + 1)
-        return first_failure(r.time_s[row], r.alpha_rad[row], r.torque_nm[row], loop_closure_from_violation(self._violation[row]) * 1e3,
+        return first_failure(r.time_s[row], r.alpha_rad[row], r.torque_nm[row], loop_closure_from_violation(self.loop_violation[row]) * 1e3,
                              self.plant.physics_was_reset(), self.plant.stopping_warning()) is not None
 
     def _note_stops(self, k: int) -> None:
@@ -336,7 +339,7 @@ class _Recorder:
         r.motor_power_w[sl] = r.applied_torque_nm[sl] * -r.alpha_dot_rad_s[sl]  # lifting torque, α positive down
         r.platform_position_mm[sl] = platform_position_from_pose(geometry, self._pose[sl]) * 1e3
         r.platform_tilt_deg[sl] = np.degrees(platform_tilt_from_pose(self._pose[sl]))
-        r.loop_closure_error_mm[sl] = loop_closure_from_violation(self._violation[sl]) * 1e3
+        r.loop_closure_error_mm[sl] = loop_closure_from_violation(self.loop_violation[sl]) * 1e3
         r.loop_force_n[sl] = loop_force_from_efc(self._force[sl])
         failure = first_failure(r.time_s[sl], r.alpha_rad[sl], r.torque_nm[sl], r.loop_closure_error_mm[sl],
                                 self.plant.physics_was_reset(), self.plant.stopping_warning())

@@ -496,9 +496,13 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         box = 1.0 if o.normalize_action else o.action_limit_nm
         self.action_space = spaces.Box(-box, box, shape=(3,), dtype=o.dtype)
         self._obs_low, self._obs_high = observation_bounds(self.plant.geometry)
+        self._obs_low_measured, self._obs_high_measured = self._obs_low[:6].copy(), self._obs_high[:6].copy()
+        self._measurement = np.empty(6)  # the measured part of an observation, clipped there before it is converted
         self.observation_space = spaces.Box(self._obs_low.astype(o.dtype), self._obs_high.astype(o.dtype), dtype=o.dtype)
         self._dtype = o.dtype
         self._frame_skip = o.frame_skip
+        if self._frame_skip == 1:  # one control period per step: no frame loop between the caller and it
+            self.step = self._control_step  # type: ignore[method-assign]
         self._weights = o.weights_rad
         self._finite = True
         self._low, self._high = -np.full(3, box), np.full(3, box)
@@ -580,6 +584,7 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         self.config = RunConfig(trajectory=spec, controller=self.controller, gains_source=self.gains, parameters_source=self.parameters,
                                 scenario=episode.scenario, seed=episode.noise_seed, fopid_derivative=self.fopid_derivative)
         reference, self._obs_reference = self._reference(spec)
+        self._obs_reference_typed: np.ndarray = self._obs_reference.astype(self._dtype)
         plant.reset(reference.position_m[0])
         self._ctc = None
         if self.action_mode == ActionMode.RESIDUAL:
@@ -593,7 +598,7 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         self._record_step, self._step_failed = loop.recorder.record_step, loop.recorder.step_failed
         self._ref_alpha, self._ref_alpha_dot = reference.alpha_rad, reference.alpha_dot_rad_s
         self._alpha_v, self._alpha_dot_v = plant.alpha_view, plant.alpha_dot_view
-        self._loop_rows = plant.loop_rows
+        self._loop_violation = loop.recorder.loop_violation
         self._n, self._k, self._done = len(reference), 0, False
         self._reference_world = None
         self._measured, self._measured_dot = self._sense(0)
@@ -602,6 +607,20 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         if episode.randomized:
             info["randomized"] = dict(episode.randomized)
         return self._observation.copy(), info
+
+    def _observe_step(self, measured: np.ndarray, measured_dot: np.ndarray, k: int, finite: bool) -> np.ndarray:
+        """`_observe` of step k's observation: the reference part is within the bounds and in the
+        observation's dtype already (`reference_rows`, `_obs_reference_typed`), so only the
+        measurement is clipped and converted."""
+        head = self._measurement
+        head[:3] = measured
+        head[3:] = measured_dot
+        np.minimum(np.maximum(head, self._obs_low_measured, out=head), self._obs_high_measured, out=head)
+        observation = np.concatenate((head.astype(self._dtype), self._obs_reference_typed[k]))
+        self._finite = finite
+        if not finite:
+            np.nan_to_num(observation, copy=False, nan=0.0)
+        return observation
 
     def _observe(self, observation: np.ndarray, finite: bool | None = None) -> np.ndarray:
         """The observation as the space has it: within its bounds, finite, in its dtype. Notes
@@ -633,9 +652,9 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         a = np.asarray(action, dtype=float) if self._scale is None else np.multiply(action, self._scale, dtype=float)  # N·m
         if a.shape != (3,):
             raise ConfigError(f"{ENV_ID}: an action is three torques (N·m), got shape {a.shape}")
-        if not a @ a <= self._limit_nm_squared:  # perhaps outside the box (no component can be inside this), or not finite
+        if not a.dot(a) <= self._limit_nm_squared:  # perhaps outside the box (no component can be inside this), or not finite
             u = np.minimum(np.maximum(np.asarray(action, dtype=float), self._low), self._high)  # in the action's units
-            if not math.isfinite(u @ u):
+            if not math.isfinite(u.dot(u)):
                 return self._end_without_step(k, f"action {np.array2string(u, precision=4)} is not finite at step {k} "
                                                  f"(t = {k * CONTROL_PERIOD_S:.3f} s)")
             a = u if self._scale is None else u * self._scale
@@ -646,15 +665,15 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
             torque = self._ctc(k, measured, measured_dot)
             torque += a
         self._act(k, torque)
-        torque2 = torque @ torque
+        torque2 = torque.dot(torque)  # ndarray.dot: half the cost of @ on three numbers
         reason = None
         try:
-            self._record_step(k, measured, measured_dot)
+            moved = self._record_step(k, measured, measured_dot)
             # The loop's check of this step (`step_failed`) behind a screen of what is at hand: the
             # torque, whether the state k seen was finite, MuJoCo's clock (a reset restarts it) and
             # the loops' rows (while no joint is at a stop), each against half its limit.
-            violation, _, moved = self._loop_rows()
-            if not (torque2 <= SCREEN_TORQUE_NM2 and self._finite and not moved and violation @ violation <= SCREEN_CLOSURE_M2
+            violation = self._loop_violation[k]
+            if not (torque2 <= SCREEN_TORQUE_NM2 and self._finite and not moved and violation.dot(violation) <= SCREEN_CLOSURE_M2
                     and abs(self.plant.time_s - (k + 1) * CONTROL_PERIOD_S) < 0.5 * CONTROL_PERIOD_S) and self._step_failed(k):
                 self._recorder.finish_block(k + 1)  # raises the DivergenceError that says why
         except DivergenceError as exc:
@@ -667,10 +686,10 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         if reason is not None or k == self._n:
             return self._last_step(k, torque, reason)
         e, e_dot = self._alpha_v - self._ref_alpha[k], self._alpha_dot_v - self._ref_alpha_dot[k]  # of the true state k
-        ee, ed = e @ e, e_dot @ e_dot
+        ee, ed = e.dot(e), e_dot.dot(e_dot)
         measured, measured_dot = self._measured, self._measured_dot = self._sense(k)
         # A finite true state measures finite (noise, encoder, differences of finite numbers).
-        self._observation = observation = self._observe(np.concatenate((measured, measured_dot, self._obs_reference[k])), math.isfinite(ee + ed))
+        self._observation = observation = self._observe_step(measured, measured_dot, k, math.isfinite(ee + ed))
         wq, wv, wt = self._weights
         cost = wq * ee + wv * ed + wt * torque2
         return observation, -float(cost) if cost <= self.max_step_cost else -self.max_step_cost, False, False, {"step": k}
