@@ -43,7 +43,7 @@ def read_capped(path: str | os.PathLike, cap_bytes: int, what: str, error: type[
     try:
         info = path.stat()
         if not stat.S_ISREG(info.st_mode):  # a FIFO without a writer would block for ever, a device never ends
-            raise error(f"{what} {path} is {_not_regular(info.st_mode)}, not a regular file; deltasim reads inputs of known size")
+            raise error(f"{what} {path} is {file_kind(info.st_mode)}, not a regular file; deltasim reads inputs of known size")
         size = info.st_size
         if size <= cap_bytes:
             # O_NONBLOCK: a FIFO put in its place since the check does not block the open
@@ -63,7 +63,11 @@ def read_capped(path: str | os.PathLike, cap_bytes: int, what: str, error: type[
     return data
 
 
-def _not_regular(mode: int) -> str:
+def file_kind(mode: int) -> str:
+    """What a file of `mode` (``st_mode``) is, for a message: "a folder", "a FIFO (named pipe)", "a
+    device", "a socket", or "not a regular file"."""
+    if stat.S_ISDIR(mode):
+        return "a folder"
     if stat.S_ISFIFO(mode):
         return "a FIFO (named pipe)"
     if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):

@@ -47,6 +47,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from deltasim.config import file_kind
 from deltasim.errors import ConfigError, DeltaSimError, FileAccessError, OutputError
 
 __all__ = [
@@ -182,20 +183,6 @@ def _check_outside_package(path: Path, option: str) -> None:
                           "change the robot and data every later run uses; choose a folder of your own")
 
 
-def _kind_of(mode: int) -> str:
-    import stat
-
-    if stat.S_ISDIR(mode):
-        return "a folder"
-    if stat.S_ISFIFO(mode):
-        return "a FIFO (named pipe)"
-    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
-        return "a device"
-    if stat.S_ISSOCK(mode):
-        return "a socket"
-    return "not a regular file"
-
-
 def is_run_file_name(name: str) -> bool:
     """True if a file of this name would be taken for a run's own file (`RUN_FILE_SUFFIXES`)."""
     return name.endswith(RUN_FILE_SUFFIXES)
@@ -227,7 +214,7 @@ def check_destination(path: str | os.PathLike, *, run_file: bool = False, what: 
             raise OutputError(f"{what} {path} is a symbolic link; deltasim never writes through a link (it would change the "
                               "file it points to): remove the link or choose another name")
         if not stat.S_ISREG(info.st_mode):
-            raise OutputError(f"{what} {path} exists and is {_kind_of(info.st_mode)}; give a file name")
+            raise OutputError(f"{what} {path} exists and is {file_kind(info.st_mode)}; give a file name")
     _check_outside_package(path, what)
     if run_file:
         return path
@@ -304,7 +291,7 @@ def check_folder_destination(path: str | os.PathLike, option: str = "--out") -> 
     except OSError as exc:
         raise OutputError(f"{option} {path}: {exc.strerror or exc}") from None
     if not stat.S_ISDIR(info.st_mode):
-        raise OutputError(f"{option} {path} exists and is {_kind_of(info.st_mode) if not stat.S_ISREG(info.st_mode) else 'a file'}, "
+        raise OutputError(f"{option} {path} exists and is {file_kind(info.st_mode) if not stat.S_ISREG(info.st_mode) else 'a file'}, "
                           "not a folder")
     return path
 
