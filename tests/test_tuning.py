@@ -112,7 +112,7 @@ def test_paper_specs_are_reported_infeasible(paper_result):
     assert all(by_eq[eq].met for eq in ("(39)", "(41)", "(42)", "ISE"))
     assert any("mu > 1.111" in reason for reason in r.reasons)
     assert any("phase slope (40)" in reason for reason in r.reasons)
-    # No flat-phase design with positive gains regulates (the reason (40) is a penalty).
+    # No flat-phase design with gains above the floor regulates (the reason (40) is a penalty).
     assert r.flat_phase_candidates > 100 and r.flat_phase_regulating_count == 0
     # The phase margin stays below the 90 mu_max bound, and reaches the best value found by a
     # dense search (82.38 deg with 12+ starts; tolerance 0.5 deg); crossover within 0.1 %.
@@ -169,15 +169,19 @@ def test_gains_for_crossover_places_the_loop_shape(w_c, lam, mu, pm, slope):
 
 def test_committed_tuned_gains_are_the_tuner_output(preset_result):
     # deltasim/data/gains/tuned.json was written by `deltasim tune --crossover-rad-s 190 --write`. The
-    # tuner is deterministic on one machine (grid starts, SLSQP), but its optimum is flat along k_i:
-    # on another CPU's BLAS kernels SLSQP stops elsewhere on that ridge (measured: k_i 0.6 % apart,
-    # the same phase margin within 0.001 deg). So the committed gains must be the tuner's within
-    # 1 % each, and its loop within 0.01 deg of phase margin, 0.01 % of crossover and 0.01 % of ISE.
+    # tuner is deterministic on one machine (grid starts, SLSQP), but its optimum is flat along k_i
+    # (and μ just below 1): on other CPUs' BLAS kernels SLSQP stops elsewhere on that ridge
+    # (measured on two AMD EPYCs: k_i 0.6 % and 3.4 % apart, μ 2e-4, the phase margin within
+    # 0.0005 deg, the ISE within 8e-6). So the committed loop must be the tuner's within 0.01 deg of
+    # phase margin, 0.01 % of crossover and 0.01 % of ISE, k_p and k_d within 1 %, λ and μ within
+    # 1e-3, and k_i, the ridge's direction, within 5 %.
     from deltasim.control.tuning import evaluate_gains, evaluate_sampled_loop
 
     tuned = load_gains("fopid", "tuned")
-    for name in ("kp", "ki", "kd", "lam", "mu"):
-        assert getattr(tuned, name) == pytest.approx(getattr(preset_result.gains, name), rel=1e-2)
+    found_gains = preset_result.gains
+    assert tuned.kp == pytest.approx(found_gains.kp, rel=1e-2) and tuned.kd == pytest.approx(found_gains.kd, rel=1e-2)
+    assert tuned.lam == pytest.approx(found_gains.lam, abs=1e-3) and tuned.mu == pytest.approx(found_gains.mu, abs=1e-3)
+    assert tuned.ki == pytest.approx(found_gains.ki, rel=5e-2)
     committed, found = evaluate_gains(tuned), evaluate_gains(preset_result.gains)
     assert committed.phase_margin_deg == pytest.approx(found.phase_margin_deg, abs=1e-2)
     assert committed.crossover_rad_s == pytest.approx(found.crossover_rad_s, rel=1e-4)

@@ -19,7 +19,7 @@ Feasibility: ∠C(jω) is the argument of a sum of three vectors with arguments 
 The phase margin is ∠C(jω_c), so pm = 100° needs μ > 1.11, and Table 4's μ = 0.88 caps it at
 79.2°. :func:`tune_fopid` minimises the paper's (pm - pm_req)² subject to (39), (41), (42) and
 the paper's ISE target on the *sampled* loop (stable, ISE after a unit initial error bounded),
-with the flat phase (40) as a penalty: no flat-phase design with positive gains regulates the
+with the flat phase (40) as a penalty: no flat-phase design with gains above the floor regulates the
 sampled loop (the tuner counts them and says so). With the default μ ≤ 1 it reports pm as not
 met, with this reason; ``mu_max > 1.11`` lifts the cap, and the tuner then reports which
 constraints are active instead.
@@ -195,8 +195,7 @@ def tune_fopid(
         k = gains_for_crossover(lam, mu, pm, slope, w_c)
         if k is None:
             k = np.full(3, -1.0)
-        scale = np.array([w_c**2, w_c ** (2.0 + lam), w_c ** (2.0 - mu)])
-        positivity = k / scale - gain_floor
+        positivity = k / gain_scale(lam, mu, w_c) - gain_floor
         if np.all(positivity >= 0.0):
             gains = FOPIDGains(float(k[0]), float(k[1]), float(k[2]), lam, mu)
             lt, ls = loop_response(gains, grid_t), loop_response(gains, grid_s)
@@ -250,7 +249,9 @@ def tune_fopid(
             for mu in np.linspace(mu_min, mu_max, 19):
                 for pm in np.arange(5.0, pm_hi, 2.5):
                     k = gains_for_crossover(lam, mu, pm, 0.0, w_c)
-                    if k is None or not np.all(k > 0.0):
+                    # Gains above the tuner's floor only: a gain left by a cancellation at
+                    # roundoff (k_p ~ 1e-13) is a pure derivative whose loop sits at |z| = 1.
+                    if k is None or not np.all(k >= gain_floor * gain_scale(lam, mu, w_c)):
                         continue
                     flat_candidates += 1
                     flat = FOPIDGains(float(k[0]), float(k[1]), float(k[2]), lam, mu)
@@ -302,7 +303,7 @@ def tune_fopid(
     if specs.flat_phase and not by_eq["(40)"].met:
         reasons.append(
             f"phase slope (40) = 0 is not compatible with a regulating sampled loop: of {flat_candidates} "
-            f"flat-phase gain sets with positive gains on a 21 x 19 x 2.5-deg (lam, mu, pm) grid, "
+            f"flat-phase gain sets with gains above the floor on a 21 x 19 x 2.5-deg (lam, mu, pm) grid, "
             f"{flat_regulating} give a stable loop with finite ISE"
             + ("" if flat_regulating == 0 else " and none of those meets the other constraints")
             + f"; the slope is traded against the phase margin (weight {slope_weight_deg_per_rad_s:g} deg/(rad/s) ~ 10 deg)"
@@ -321,6 +322,12 @@ def tune_fopid(
         flat_phase_regulating_count=flat_regulating,
         flat_phase_candidates=flat_candidates,
     )
+
+
+def gain_scale(lam: float, mu: float, crossover_rad_s: float) -> np.ndarray:
+    """(k_p, k_i, k_d)'s natural scales at the crossover: ω_c², ω_c^(2+λ), ω_c^(2-μ)."""
+    w_c = crossover_rad_s
+    return np.array([w_c**2, w_c ** (2.0 + lam), w_c ** (2.0 - mu)])
 
 
 def _moved_starts(starts: list, seed: int, bounds: Sequence[tuple[float, float]], grid_points: int, constraints) -> list:
