@@ -496,8 +496,12 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         box = 1.0 if o.normalize_action else o.action_limit_nm
         self.action_space = spaces.Box(-box, box, shape=(3,), dtype=o.dtype)
         self._obs_low, self._obs_high = observation_bounds(self.plant.geometry)
-        self._obs_low_measured, self._obs_high_measured = self._obs_low[:6].copy(), self._obs_high[:6].copy()
-        self._measurement = np.empty(6)  # the measured part of an observation, clipped there before it is converted
+        # Step observations are assembled in one buffer of the space's dtype and copied out; the
+        # measured part is clipped there, after conversion, against the converted bounds (the same
+        # numbers: rounding to float32 keeps the order).
+        self._obs_low_measured, self._obs_high_measured = self._obs_low[:6].astype(o.dtype), self._obs_high[:6].astype(o.dtype)
+        self._observation_buffer = np.empty(self._obs_low.size, dtype=o.dtype)
+        self._measurement = self._observation_buffer[:6]
         self.observation_space = spaces.Box(self._obs_low.astype(o.dtype), self._obs_high.astype(o.dtype), dtype=o.dtype)
         self._dtype = o.dtype
         self._frame_skip = o.frame_skip
@@ -611,12 +615,13 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
     def _observe_step(self, measured: np.ndarray, measured_dot: np.ndarray, k: int, finite: bool) -> np.ndarray:
         """`_observe` of step k's observation: the reference part is within the bounds and in the
         observation's dtype already (`reference_rows`, `_obs_reference_typed`), so only the
-        measurement is clipped and converted."""
-        head = self._measurement
-        head[:3] = measured
-        head[3:] = measured_dot
+        measurement is converted and clipped."""
+        buffer, head = self._observation_buffer, self._measurement
+        buffer[:3] = measured
+        buffer[3:6] = measured_dot
         np.minimum(np.maximum(head, self._obs_low_measured, out=head), self._obs_high_measured, out=head)
-        observation = np.concatenate((head.astype(self._dtype), self._obs_reference_typed[k]))
+        buffer[6:] = self._obs_reference_typed[k]
+        observation = buffer.copy()
         self._finite = finite
         if not finite:
             np.nan_to_num(observation, copy=False, nan=0.0)
