@@ -499,8 +499,9 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         # Step observations are assembled in one buffer of the space's dtype and copied out; the
         # measured part is clipped there, after conversion, against the converted bounds (the same
         # numbers: rounding to float32 keeps the order).
-        self._obs_low_measured, self._obs_high_measured = self._obs_low[:6].astype(o.dtype), self._obs_high[:6].astype(o.dtype)
-        self._observation_buffer = np.empty(self._obs_low.size, dtype=o.dtype)
+        self._obs_low_measured: np.ndarray = self._obs_low[:6].astype(o.dtype)
+        self._obs_high_measured: np.ndarray = self._obs_high[:6].astype(o.dtype)
+        self._observation_buffer: np.ndarray = np.empty(self._obs_low.size, dtype=o.dtype)
         self._measurement = self._observation_buffer[:6]
         self.observation_space = spaces.Box(self._obs_low.astype(o.dtype), self._obs_high.astype(o.dtype), dtype=o.dtype)
         self._dtype = o.dtype
