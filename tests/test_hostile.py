@@ -227,7 +227,6 @@ def test_5_checking_a_description_writes_nowhere(tmp_path, monkeypatch, capsys):
 
 
 def test_5_export_fmu_stages_beside_its_output(tmp_path):
-    pytest.importorskip("pythonfmu")
     system_temp = tmp_path / "system-temp"
     system_temp.mkdir()
     proc = _deltasim("export-fmu", "--out", tmp_path / "fmu" / "delta.fmu", env={**ENV, "TMPDIR": str(system_temp)}, timeout=300)
