@@ -508,7 +508,7 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         self._frame_skip = o.frame_skip
         if self._frame_skip == 1:  # one control period per step: no frame loop between the caller and it
             self.step = self._control_step  # type: ignore[method-assign]
-        self._weights = o.weights_rad
+        self._weights = tuple(map(float, o.weights_rad))
         self._finite = True
         self._low, self._high = -np.full(3, box), np.full(3, box)
         self._limit_nm_squared = o.action_limit_nm**2
@@ -671,7 +671,7 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
             torque = self._ctc(k, measured, measured_dot)
             torque += a
         self._act(k, torque)
-        torque2 = torque.dot(torque)  # ndarray.dot: half the cost of @ on three numbers
+        torque2 = float(torque.dot(torque))  # ndarray.dot: half the cost of @ on 3 numbers; floats: faster arithmetic than numpy scalars
         reason = None
         try:
             moved = self._record_step(k, measured, measured_dot)
@@ -692,13 +692,13 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         if reason is not None or k == self._n:
             return self._last_step(k, torque, reason)
         e, e_dot = self._alpha_v - self._ref_alpha[k], self._alpha_dot_v - self._ref_alpha_dot[k]  # of the true state k
-        ee, ed = e.dot(e), e_dot.dot(e_dot)
+        ee, ed = float(e.dot(e)), float(e_dot.dot(e_dot))
         measured, measured_dot = self._measured, self._measured_dot = self._sense(k)
         # A finite true state measures finite (noise, encoder, differences of finite numbers).
         self._observation = observation = self._observe_step(measured, measured_dot, k, math.isfinite(ee + ed))
         wq, wv, wt = self._weights
         cost = wq * ee + wv * ed + wt * torque2
-        return observation, -float(cost) if cost <= self.max_step_cost else -self.max_step_cost, False, False, {"step": k}
+        return observation, -cost if cost <= self.max_step_cost else -self.max_step_cost, False, False, {"step": k}
 
     @np.errstate(over="ignore", invalid="ignore")  # a diverging state's inf/NaN are why the episode ends
     def _last_step(self, k: int, torque: np.ndarray, reason: str | None) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
