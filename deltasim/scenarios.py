@@ -122,14 +122,17 @@ class Scenario:
 
     def with_parameters(self, **values: dict[str, Any]) -> Scenario:
         """This scenario with some parameters of the effects it has replaced: ``with_parameters(
-        payload={"mass_kg": 5})``. Parameters of effects it does not have are ignored."""
+        payload={"mass_kg": 5})``. Parameters of effects it does not have are ignored, but checked
+        all the same (a value outside its range is refused either way)."""
         changes: dict[str, Any] = {}
         for kind, params in values.items():
             if kind not in EFFECTS:
                 raise ConfigError(f"unknown effect {kind!r}; valid: {', '.join(EFFECTS)}")
             effect = getattr(self, kind)
-            if effect is not None and params:
-                changes[kind] = type(effect).from_dict({**effect.to_dict(), **params})
+            if params:
+                changed = EFFECTS[kind].from_dict({**(effect or EFFECTS[kind]()).to_dict(), **params})
+                if effect is not None:
+                    changes[kind] = changed
         return dataclasses.replace(self, **changes)
 
     # -- what the run needs ----------------------------------------------------------------------

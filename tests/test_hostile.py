@@ -489,6 +489,11 @@ def test_14_a_disturbance_after_the_trajectory_s_end_is_refused(tiny, tmp_path, 
 # -- 15. physically meaningless values ----------------------------------------------------------------------------
 @pytest.mark.parametrize("extra, says", [
     (["--condition", "payload", "--payload-kg", "1e6"], "payload.mass_kg = 1e+06 kg is outside [0, 1000] kg"),
+    # Without the effect the option changes nothing, but a value outside its range is refused all the same.
+    (["--payload-kg", "1e6"], "payload.mass_kg = 1e+06 kg is outside [0, 1000] kg"),
+    (["--payload-kg", "nan"], "payload.mass_kg must be a finite number, got nan"),
+    (["--noise-deg", "-5"], "noise.position_deg must be >= 0 deg, got -5.0"),
+    (["--disturbance-start", "-1"], "disturbance.start_s must be >= 0 s, got -1.0"),
     (["--condition", "noise", "--noise-deg", "1e9"], "noise.position_deg = 1e+09 deg is outside [0, 90] deg"),
     (["--condition", "noise", "--noise-rate-hz", "1e-9"], "noise.rate_hz = 1e-09 Hz is below 0.01 Hz"),
     (["--condition", "disturbance", "--disturbance-start", "0.3", "--disturbance-amplitude", "1e11"],
