@@ -49,6 +49,8 @@ class SeriesOptions:
     """Which joint (1-3) each of the three columns is."""
     shift_s: float = 0.0
     """Added to the side's times."""
+    flags: str = "--"
+    """How the command line names this side's options in messages (``--b-`` for ``--b-columns``)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -83,9 +85,9 @@ def read_series(path: str | os.PathLike, quantity: str = Quantity.TORQUE.value, 
     for name, value, valid in (("order", options.order, lambda v: sorted(v) == [1, 2, 3]),
                                ("sign", options.sign, lambda v: len(v) == 3 and all(s in (-1.0, 1.0) for s in v))):
         if not valid(tuple(value)):
-            raise ConfigError(f"{path}: {name} must be three values ({'a permutation of 1, 2, 3' if name == 'order' else '1 or -1 each'}), got {value!r}")
+            raise ConfigError(f"{path}: {options.flags}{name} must be three values ({'a permutation of 1, 2, 3' if name == 'order' else '1 or -1 each'}), got {value!r}")
     if not math.isfinite(options.shift_s):
-        raise ConfigError(f"{path}: the time shift must be a finite number, got {options.shift_s!r}")
+        raise ConfigError(f"{path}: the time shift ({options.flags}shift-ms) must be a finite number, got {options.shift_s!r}")
     if path.suffix.lower() == ".mcap":
         t, values, acceleration, names, kind = _from_log(path, quantity, options)
     else:
@@ -105,8 +107,10 @@ def read_series(path: str | os.PathLike, quantity: str = Quantity.TORQUE.value, 
 def _from_log(path: Path, quantity: str, options: SeriesOptions):
     from deltasim.logs import read_run
 
-    if options.columns is not None or options.time_column is not None or options.unit is not None or options.time_unit is not None:
-        raise ConfigError(f"{path}: a deltasim log has its own fields and units; --columns, --time, --unit and --time-unit are for tables")
+    o = options
+    if o.columns is not None or o.time_column is not None or o.unit is not None or o.time_unit is not None:
+        raise ConfigError(f"{path}: a deltasim log has its own fields and units; "
+                          f"{o.flags}columns, {o.flags}time, {o.flags}unit and {o.flags}time-unit are for tables")
     run = read_run(path)
     if len(run) < 2:
         raise LogError(f"{path}: fewer than 2 control steps logged")
@@ -126,7 +130,7 @@ def _from_table(path: Path, quantity: str, options: SeriesOptions):
         wanted = tuple(f"tau{i}_nm" for i in (1, 2, 3)) if quantity == Quantity.TORQUE else tuple(f"alpha{i}_rad" for i in (1, 2, 3))
         acceleration = np.column_stack([table.column(f"alpha{i}_ddot_rad_s2") for i in (1, 2, 3)]) if "alpha1_ddot_rad_s2" in names else None
         if options.unit is not None and unit_factor(options.unit, quantity) != 1.0:
-            raise ConfigError(f"{path}: a deltasim torques file is in N·m and rad; --unit does not apply")
+            raise ConfigError(f"{path}: a deltasim torques file is in N·m and rad; {options.flags}unit does not apply")
         t = table.column(options.time_column) if options.time_column else table.column("t_s")
         return t * _time_factor(options.time_unit, "t_s"), np.column_stack([table.column(c) for c in wanted]), acceleration, wanted, "torques"
     time_name = options.time_column or _find_time(names)
@@ -138,10 +142,10 @@ def _from_table(path: Path, quantity: str, options: SeriesOptions):
         rest = tuple(n for n in names if n != time_name)
         if len(rest) != 3:
             raise ConfigError(f"{path}: {len(rest)} columns besides {time_name!r} ({', '.join(rest[:6])}{', ...' if len(rest) > 6 else ''}); "
-                              "say which three are the joints with --columns")
+                              f"say which three are the joints with {options.flags}columns")
         wanted = rest
     if len(wanted) != 3:
-        raise ConfigError(f"{path}: --columns must name three columns (joints 1, 2, 3), got {len(wanted)}")
+        raise ConfigError(f"{path}: {options.flags}columns must name three columns (joints 1, 2, 3), got {len(wanted)}")
     missing = [c for c in wanted if c not in names]
     if missing:
         raise ConfigError(f"{path}: no column {missing[0]!r}; its columns are {', '.join(names)}")

@@ -118,7 +118,7 @@ def test_a_log_against_itself_and_angles(tmp_path, short_path):
     (["--b-time", "clock"], "no column 'clock'"),
     (["--b-order", "1,1,2"], "permutation"),
     (["--b-time-unit", "h"], "unknown time unit"),
-    ([], "say which three are the joints"),
+    ([], "say which three are the joints with --b-columns"),  # the option of the side at fault, as the parser knows it
 ])
 def test_bad_columns_and_units_are_one_line(tmp_path, capsys, options, message):
     good, table = tmp_path / "good.csv", tmp_path / "other.csv"

@@ -81,7 +81,7 @@ def handle(args: argparse.Namespace) -> ExitCode:
         options = SeriesOptions(columns=getattr(args, f"{side}_columns"), time_column=getattr(args, f"{side}_time"),
                                 time_unit=getattr(args, f"{side}_time_unit"), unit=getattr(args, f"{side}_unit"),
                                 sign=getattr(args, f"{side}_sign"), order=getattr(args, f"{side}_order"),
-                                shift_s=shift * 1e-3 if math.isfinite(shift) else shift)
+                                shift_s=shift * 1e-3 if math.isfinite(shift) else shift, flags=f"--{side}-")
         sides.append(read_series(getattr(args, side), args.quantity, options))
     if args.dt_ms is not None and not (math.isfinite(args.dt_ms) and args.dt_ms > 0):
         raise ConfigError(f"--dt-ms must be a positive number, got {args.dt_ms}")
