@@ -141,7 +141,8 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     """Options shared by `run` and `batch`: scenario files, effect parameters, the sensing choices.
 
     The effect parameters change the effects a scenario has (a preset's, or a file's) and are
-    ignored by scenarios without that effect; unset, each effect keeps its own value.
+    ignored by scenarios without that effect (but checked all the same); unset, each effect keeps
+    its own value.
     """
     from deltasim.effects import Payload, SensorNoise, TorqueDisturbance
 
