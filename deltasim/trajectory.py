@@ -321,7 +321,8 @@ def named_trajectory(name: str) -> TrajectorySpec:
     """
     key = name.upper() if isinstance(name, str) else name
     if key not in _NAMED_WAYPOINTS_MM:
-        raise TrajectoryError(f"unknown trajectory {name!r}: valid names are {TrajectoryName.listing()} (or a path to a .json trajectory file)")
+        raise TrajectoryError(f"unknown trajectory {name!r}: valid names are {TrajectoryName.listing()} "
+                              "(or a path to a trajectory file: .json waypoints or samples, .csv, .npz or another table of samples)")
     waypoints_mm = _NAMED_WAYPOINTS_MM[key]
     return TrajectorySpec(
         name=key,

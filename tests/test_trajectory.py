@@ -293,6 +293,11 @@ def test_segment_leaving_workspace_names_segment_and_first_bad_point(kinematics)
     kinematics.inverse(before, check=True)  # the point 1 mm earlier on the segment is fine
     with pytest.raises(TrajectoryError, match="leaves the workspace"):
         joint_reference(spec, kinematics)  # nothing is simulated from an invalid trajectory
+    # docs/trajectories.md quotes this error (wrapped) for the same segment from (0, 0, 360) mm.
+    with pytest.raises(TrajectoryError) as quoted:
+        validate(TrajectorySpec("dip", _mm((0, 0, 360), (0, 0, 250), (-300, 0, 250))), kinematics)
+    docs = " ".join((Path(__file__).resolve().parents[1] / "docs" / "trajectories.md").read_text().split())
+    assert f"trajectory 'dip': {quoted.value}" in docs or str(quoted.value) in docs, str(quoted.value)
 
 
 def test_zero_length_segment_names_the_waypoint():

@@ -117,7 +117,7 @@ def render_report(columns: dict[str, np.ndarray], description: dict, statistics:
               f"- Seed {description.get('seed', '?')}; every sample's draw is shared by all controllers and trajectories "
               "(common random numbers), so controllers are compared sample by sample.",
               f"- Gains `{description.get('gains', '?')}`, CTC parameters `{description.get('model', '?')}`, "
-              f"FOPID derivative `{description.get('fopid_derivative', '?')}`; {description.get('chunk_size', '?')} samples per task."]
+              f"FOPID derivative `{description.get('fopid_derivative', '?')}`; up to {description.get('chunk_size', '?')} samples per task."]
     fixed = description.get("fixed", {})
     if fixed:
         lines.append("- Fixed: " + ", ".join(f"`{k}` = {_value(v)}" for k, v in fixed.items()) + ".")

@@ -87,7 +87,7 @@ def _run(args: argparse.Namespace, spec) -> ExitCode:
     started = time.perf_counter()
     where = f"the Dask cluster at {args.scheduler}" if args.scheduler else "a local Dask cluster"
     say(f"deltasim campaign {spec.name}: {spec.samples} samples x {len(spec.trajectories)} trajectories x "
-        f"{len(spec.controllers)} controllers = {spec.runs} runs in tasks of {spec.chunk_size} samples, on {where} -> {args.out}")
+        f"{len(spec.controllers)} controllers = {spec.runs} runs in tasks of up to {min(spec.chunk_size, spec.samples)} samples, on {where} -> {args.out}")
     # The local workers' scratch space inside the campaign's folder, not the system temp folder.
     scratch = None if args.scheduler else args.out / DASK_SCRATCH
     with closing(DaskExecutor(scheduler=args.scheduler, workers=args.workers, dashboard_address=args.dashboard,
