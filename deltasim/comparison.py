@@ -105,7 +105,7 @@ def read_series(path: str | os.PathLike, quantity: str = Quantity.TORQUE.value, 
 
 
 def _from_log(path: Path, quantity: str, options: SeriesOptions):
-    from deltasim.logs import read_run
+    from deltasim.logs.reader import read_run
 
     o = options
     if o.columns is not None or o.time_column is not None or o.unit is not None or o.time_unit is not None:

@@ -37,7 +37,7 @@ from deltasim.names import Controller
 from deltasim.resources import data_path
 
 if TYPE_CHECKING:  # metrics only needs the RunLog's arrays
-    from deltasim.logs import RunLog
+    from deltasim.logs.reader import RunLog
 
 __all__ = [
     "INDEXES",
@@ -242,7 +242,7 @@ def indexes_from_log_file(path: str | os.PathLike):
         If the log holds no control step, or a channel the indexes need is not finite at some
         step (the message names the log, the channel and the step).
     """
-    from deltasim.logs import fold_steps
+    from deltasim.logs.reader import fold_steps
 
     name = os.fspath(path)
     state: dict = {}

@@ -105,7 +105,7 @@ def read_log(path: str | Path):
     LogError
         If the file does not exist or is not a readable run log.
     """
-    from deltasim.logs import read_run
+    from deltasim.logs.reader import read_run
 
     path = Path(path)
     _check_exists(path)
@@ -122,7 +122,7 @@ def read_summary(path: str | Path):
     LogError
         If the file does not exist or is not a readable run log.
     """
-    from deltasim.logs import read_log_summary
+    from deltasim.logs.reader import read_log_summary
 
     path = Path(path)
     _check_exists(path)

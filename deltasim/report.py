@@ -399,7 +399,7 @@ def plot_condition(job: FigureJob) -> list[Path]:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from deltasim.logs import read_run
+    from deltasim.logs.reader import read_run
 
     runs = {}
     for trajectory, controller, name in job.logs:  # read whole (the log is the record), drawn decimated

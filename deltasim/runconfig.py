@@ -30,7 +30,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from deltasim import __version__
-from deltasim.control.gains import Gains, load_gains
+from deltasim.control.gain_sets import Gains
+from deltasim.control.gains import load_gains
 from deltasim.control.plugins import ControllerSpec, load_controller, parse_controller_args
 from deltasim.dynamics import ParameterSet, load_parameters
 from deltasim.errors import ConfigError, DeltaSimError

@@ -129,7 +129,7 @@ def recorded_settings(files: RunFiles) -> tuple[dict | None, Path | None]:
     log = files.log
     if not log.exists():
         return None, None  # a metrics file of an older deltasim without its log: nothing to protect
-    from deltasim.logs import read_metadata
+    from deltasim.logs.reader import read_metadata
 
     try:
         metadata = read_metadata(log)

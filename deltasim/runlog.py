@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from deltasim.errors import LogError
-from deltasim.logs import RunLogWriter
+from deltasim.logs.writer import RunLogWriter
 from deltasim.record import BodyPoses, StepRecord, is_shared
 
 _LENGTH = struct.Struct("<Q")

@@ -1,4 +1,5 @@
-"""The shape of the library: imports flow one way (no circles), one owner per concept.
+"""The shape of the library: imports flow one way (no circles), one owner per concept, and each
+name is imported from the module that owns it (not through a package's façade or a re-export).
 
 The import graph is read from the source (an AST walk over ``deltasim/``), counting every import:
 at module level, inside functions, and under ``TYPE_CHECKING``. A module importing a package's
@@ -98,7 +99,7 @@ def test_the_walk_finds_the_library():
     graph = import_graph()
     assert len(graph) > 60
     assert "deltasim.plant" in graph["deltasim.simulate"]  # a module-level import
-    assert "deltasim.logs" in graph["deltasim.runfiles"]  # an import inside a function
+    assert "deltasim.logs.reader" in graph["deltasim.runfiles"]  # an import inside a function
     assert "deltasim.robot.folder" in graph["deltasim.runconfig"]
 
 
@@ -125,3 +126,71 @@ def test_a_planted_circle_is_found_whatever_its_spelling(tmp_path, spelling):
     assert import_circles(import_graph(root)) == [["deltasim.a", "deltasim.b"]]
     (root / "a.py").write_text("")
     assert import_circles(import_graph(root)) == []
+
+
+def _top_level_statements(body: list[ast.stmt]):
+    """The module's own statements, those inside top-level try/if/with blocks included (not the
+    bodies of its functions and classes)."""
+    for node in body:
+        yield node
+        if isinstance(node, (ast.If, ast.Try, ast.With)):
+            for block in ("body", "orelse", "finalbody", "handlers"):
+                for child in getattr(node, block, []):
+                    yield from _top_level_statements(child.body if isinstance(child, ast.ExceptHandler) else [child])
+
+
+def _owned_and_forwarded(path: Path, top: str) -> tuple[set[str], set[str]]:
+    """Names `path` binds itself (definitions, assignments, third-party imports), and names it
+    imports from another module of the package (forwarded)."""
+    owned: set[str] = set()
+    forwarded: set[str] = set()
+    for node in _top_level_statements(ast.parse(path.read_text(), filename=str(path)).body):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            owned.add(node.name)
+        elif isinstance(node, (ast.Assign, ast.AnnAssign, ast.AugAssign)):
+            targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+            owned.update(n.id for t in targets for n in ast.walk(t) if isinstance(n, ast.Name))
+        elif isinstance(node, ast.Import):
+            owned.update((a.asname or a.name).split(".")[0] for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            ours = node.level > 0 or (node.module or "").split(".")[0] == top
+            (forwarded if ours else owned).update(a.asname or a.name for a in node.names)
+    return owned, forwarded
+
+
+def imports_not_from_their_owner(root: Path = PACKAGE) -> list[str]:
+    """``module:line from X import name`` for every import, anywhere in a module, of a name that
+    X does not own: a name X forwards from another module, or one a package's lazy façade
+    (`deltasim.lazy`) hands out."""
+    files = {_module_name(p, root): p for p in root.rglob("*.py")}
+    top = root.name
+    cache: dict[str, tuple[set[str], set[str]]] = {}
+    found = []
+    for module, path in sorted(files.items()):
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if not isinstance(node, ast.ImportFrom) or node.level or node.module not in files:
+                continue
+            if node.module not in cache:
+                cache[node.module] = _owned_and_forwarded(files[node.module], top)
+            owned, _ = cache[node.module]
+            found += [f"{module}:{node.lineno} from {node.module} import {a.name}" for a in node.names
+                      if a.name not in owned and f"{node.module}.{a.name}" not in files]
+    return found
+
+
+def test_the_library_imports_each_name_from_its_owner():
+    # docs/architecture.md: inside the library, modules import from the room that owns a name;
+    # the packages' façades and re-exports are for the package's users.
+    assert imports_not_from_their_owner() == []
+
+
+def test_an_import_through_a_facade_or_a_re_export_is_found(tmp_path):
+    root = tmp_path / "deltasim"
+    (root / "pkg").mkdir(parents=True)
+    (root / "__init__.py").write_text("")
+    (root / "pkg" / "__init__.py").write_text("from deltasim.lazy_names import lazy\n__getattr__ = lazy('deltasim.pkg', {'room': ('thing',)})\n")
+    (root / "pkg" / "room.py").write_text("import math\ntry:\n    import zlib\nexcept ImportError:\n    zlib = None\ndef thing():\n    pass\n")
+    (root / "forward.py").write_text("from deltasim.pkg.room import thing\n")
+    (root / "user.py").write_text("from deltasim.pkg import thing\nfrom deltasim.forward import thing as t\nfrom deltasim.pkg import room\n"
+                                  "from deltasim.pkg.room import thing as fine, math, zlib\n")
+    assert imports_not_from_their_owner(root) == ["deltasim.user:1 from deltasim.pkg import thing", "deltasim.user:2 from deltasim.forward import thing"]

@@ -81,7 +81,9 @@ def handle(args: argparse.Namespace) -> ExitCode:
     """Identify, print the estimates, their deviations and the fits, write the parameter file (and plot)."""
     from deltasim.differentiation import IdentificationFilter
     from deltasim.errors import ConfigError
-    from deltasim.identification import SCALED_CONDITION_WARNING, format_estimates, format_nrmse, identify, plot_predictions, write_parameter_file
+    from deltasim.identification.model import SCALED_CONDITION_WARNING
+    from deltasim.identification.procedure import identify, write_parameter_file
+    from deltasim.identification.report import format_estimates, format_nrmse, plot_predictions
     from deltasim.outputs import check_destination
     from deltasim.plant import route_mujoco_warnings_to_logging
 

@@ -44,7 +44,9 @@ def _build(geometry: Path | None, out: Path | None, replace: bool) -> ExitCode:
 
     from deltasim.outputs import check_folder_destination
     from deltasim.plant import route_mujoco_warnings_to_logging
-    from deltasim.robot import IDENTITY_FILE, authors_description, build_robot_files, load_description, write_robot_folder
+    from deltasim.robot.build import build_robot_files, write_robot_folder
+    from deltasim.robot.description import authors_description, load_description
+    from deltasim.robot.folder import IDENTITY_FILE
 
     route_mujoco_warnings_to_logging()
     if out is not None:

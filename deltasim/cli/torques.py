@@ -43,7 +43,7 @@ def handle(args: argparse.Namespace) -> ExitCode:
     from deltasim.motion import resolve_motion
     from deltasim.outputs import check_name
     from deltasim.plant import DeltaPlant, route_mujoco_warnings_to_logging
-    from deltasim.robot import is_authors_robot, robot_folder
+    from deltasim.robot.folder import is_authors_robot, robot_folder
     from deltasim.trajectory import joint_reference
 
     route_mujoco_warnings_to_logging()

@@ -57,16 +57,9 @@ def handle(args: argparse.Namespace) -> ExitCode:
     With ``--strict``, a spec not met raises `TuningError` (exit 2).
     """
     from deltasim.control.gains import load_gain_sets
-    from deltasim.control.tuning import (
-        check_specs,
-        describe_gains,
-        evaluate_gains,
-        evaluate_sampled_loop,
-        format_checks,
-        format_evaluation,
-        tune_fopid,
-        write_tuned_gains,
-    )
+    from deltasim.control.loopshape import check_specs, describe_gains, evaluate_gains, format_checks, format_evaluation
+    from deltasim.control.sampled import evaluate_sampled_loop
+    from deltasim.control.tuning import tune_fopid, write_tuned_gains
     from deltasim.errors import TuningError
 
     specs = _specs_from_args(args)

@@ -13,12 +13,8 @@ Angel & Viola (2018), eq. (23)-(42).
 
 from __future__ import annotations
 
-from deltasim.control.gains import (
-    FOPIDGains,
-    IOPIDGains,
-    load_gains,
-    make_controller,
-)
+from deltasim.control.gain_sets import FOPIDGains, IOPIDGains
+from deltasim.control.gains import load_gains, make_controller
 from deltasim.control.interface import Controller, OuterLoop, PlannedController, Reference, Sensors
 
 __all__ = [

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import optimize
 
-from deltasim.control.gains import FOPIDGains, Gains
+from deltasim.control.gain_sets import FOPIDGains, Gains
 from deltasim.control.sampled import SampledLoopEvaluation
 from deltasim.control.specs import MAX_FREQUENCY_RAD_S, FOPIDSpecs
 from deltasim.errors import TuningError

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import linalg
 
-from deltasim.control.gains import FOPIDGains, Gains
+from deltasim.control.gain_sets import FOPIDGains, Gains
 from deltasim.names import Controller
 
 

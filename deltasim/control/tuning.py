@@ -41,7 +41,8 @@ from pathlib import Path
 import numpy as np
 from scipy import optimize
 
-from deltasim.control.gains import FOPIDGains, IOPIDGains, save_gains_file
+from deltasim.control.gain_sets import FOPIDGains, IOPIDGains
+from deltasim.control.gains import save_gains_file
 from deltasim.control.loopshape import (
     LoopEvaluation,
     SpecCheck,

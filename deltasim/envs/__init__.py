@@ -23,6 +23,7 @@ try:
 except ImportError as exc:  # the extra is not installed
     raise ImportError("deltasim.envs needs Gymnasium: pip install 'deltasim[rl]'") from exc
 
+from deltasim.envs.episodes import random_trajectory
 from deltasim.envs.tracking import (
     DEFAULT_MAX_EPISODE_STEPS,
     ENV_ID,
@@ -30,7 +31,6 @@ from deltasim.envs.tracking import (
     DeltaTrackingEnv,
     observation_bounds,
     observation_records,
-    random_trajectory,
 )
 from deltasim.envs.vector import DeltaTrackingVectorEnv
 

@@ -2,7 +2,7 @@
 
 `DeltaTrackingVectorEnv` is N copies of `deltasim.envs.tracking.DeltaTrackingEnv` advanced
 together: the plants are one `deltasim.plant.PlantBatch` (one `mujoco.rollout` call per step
-for all N), and the sensors, actuators and the residual's computed torque are the lockstep
+for all N, or two when some carry a payload body and some do not), and the sensors, actuators and the residual's computed torque are the lockstep
 loop's vectorised banks (`deltasim.lockstep.BatchSensors`, `BatchActuators`,
 `BatchComputedTorque`: one outer loop of 3N channels). Each env has its own episode: its own
 trajectory (a segment, or a random one), scenario (``randomize``), noise seed and step, drawn

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from deltasim.control.gains import Gains
+from deltasim.control.gain_sets import Gains
 from deltasim.differentiation import closed_loop_bandwidth_hz
 from deltasim.dynamics import (
     ParameterSet,
@@ -91,7 +91,7 @@ def _velocity_source(metadata: dict) -> str | None:
 def _closed_loop_of(metadata: dict, where: str) -> ClosedLoop | None:
     """The log's controller, or None if the metadata does not describe one deltasim can rebuild."""
     from deltasim.config import dataclass_kwargs
-    from deltasim.control.gains import FOPIDGains, IOPIDGains
+    from deltasim.control.gain_sets import FOPIDGains, IOPIDGains
 
     if not isinstance(metadata, dict) or not Controller.has(metadata.get("controller")):
         return None
@@ -187,7 +187,7 @@ def read_drive_log(path: str | Path) -> DriveLog:
     IdentificationError
         See `drive_log`.
     """
-    from deltasim.logs import read_run
+    from deltasim.logs.reader import read_run
 
     path = Path(path)
     if path.is_dir():
@@ -212,7 +212,8 @@ def read_drive_log(path: str | Path) -> DriveLog:
 
 def _first_stop(path: Path) -> tuple[float, str] | None:
     """(time, message) of the log's first mechanical-stop event, or None (also for logs without events)."""
-    from deltasim.logs import EVENTS_TOPIC, read_channel
+    from deltasim.logs.format import EVENTS_TOPIC
+    from deltasim.logs.reader import read_channel
 
     try:
         times, events = read_channel(path, EVENTS_TOPIC)

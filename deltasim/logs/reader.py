@@ -34,7 +34,6 @@ from mcap.records import (
 from deltasim.errors import LogError
 from deltasim.logs.format import (
     KNOWN_OPCODES,
-    MCAP_MAGIC,
     MESSAGE_FIXED_LEN,
     MESSAGE_OPCODE,
     METADATA_NAME,
@@ -47,6 +46,7 @@ from deltasim.logs.format import (
     lz4_frame,
     zstandard,
 )
+from deltasim.outputs import MCAP_MAGIC  # the first bytes of an MCAP file
 from deltasim.record import (
     FIELDS,
     STATE_TOPIC,

@@ -48,7 +48,6 @@ from deltasim.logs.format import (
     CHANNEL_SCHEMAS,
     COMPRESSIONS,
     EVENTS_TOPIC,
-    MCAP_MAGIC,
     MESSAGE_FIXED_LEN,
     MESSAGE_OPCODE,
     METADATA_NAME,
@@ -61,7 +60,11 @@ from deltasim.logs.format import (
     lz4_frame,
     zstandard,
 )
-from deltasim.outputs import partial_path, remove_quietly
+from deltasim.outputs import (
+    MCAP_MAGIC,  # the first bytes of an MCAP file
+    partial_path,
+    remove_quietly,
+)
 from deltasim.record import (
     FIELDS,
     FIELDS_BY_TOPIC,
