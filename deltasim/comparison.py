@@ -22,7 +22,7 @@ import numpy as np
 
 from deltasim.errors import ConfigError, LogError
 from deltasim.names import Quantity
-from deltasim.tables import read_table
+from deltasim.tables import MAX_TABLE_ROWS, read_table
 from deltasim.units import time_factor, unit_factor
 
 JUMP_FRACTION = 0.05
@@ -30,6 +30,9 @@ JUMP_FRACTION = 0.05
 sample to the next (a smooth motion sampled at 1 ms changes by < 2 %; the authors' 6-1-6 plans by 1.5 %)."""
 TIME_NAMES = ("t", "t_s", "time", "time_s", "t_ms", "time_ms")
 """Time column names found without ``--time`` (any case); otherwise a column whose name starts with "time", else the first."""
+
+MAX_GRID_SAMPLES = MAX_TABLE_ROWS
+"""The most samples of the common grid (10 million: 40 minutes at 0.25 ms, about 1 GB of arrays)."""
 
 
 @dataclass(frozen=True)
@@ -259,6 +262,9 @@ def compare(a: Series, b: Series, dt_s: float | None = None, exclude_jumps_s: fl
     n = int(math.floor((end - start) / dt_s + 1e-9)) + 1
     if n < 3:
         raise ConfigError(f"{a.label} and {b.label} share {end - start:.4g} s: fewer than 3 samples of {dt_s * 1e3:g} ms")
+    if n > MAX_GRID_SAMPLES:
+        raise ConfigError(f"a grid of {dt_s * 1e3:g} ms over the {end - start:.4g} s {a.label} and {b.label} share is {n} samples; "
+                          f"at most {MAX_GRID_SAMPLES} (a longer --dt-ms)")
     t = start + np.arange(n) * dt_s
     a_values = np.column_stack([np.interp(t, a.t_s, a.values[:, i]) for i in range(3)])
     b_values = np.column_stack([np.interp(t, b.t_s, b.values[:, i]) for i in range(3)])

@@ -94,3 +94,5 @@ def read_json_file(path: str | os.PathLike, what: str, error: type[Exception]) -
         raise error(f"{what} {path} is not valid JSON: {exc}") from None
     except RecursionError:
         raise error(f"{what} {path} is nested too deeply to be a {what} (thousands of brackets)") from None
+    except ValueError as exc:  # the parser's own limits: an integer of more than 4300 digits
+        raise error(f"{what} {path} is not valid JSON for deltasim: {exc}") from None

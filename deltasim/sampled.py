@@ -498,8 +498,8 @@ def _read_npz(path: Path) -> tuple[list[str], np.ndarray, dict[str, str]]:
     first = next(iter(arrays.values()))
     if any(a.ndim != 1 or a.shape != first.shape for a in arrays.values()):
         raise TrajectoryError(f"every array must be 1-D and of the same length, got {lengths}")
-    try:
-        values = np.column_stack([a.astype(float) for a in arrays.values()])
-    except (TypeError, ValueError):
-        raise TrajectoryError("every array (but name and interpolation) must hold numbers") from None
+    if any(a.dtype.kind not in "iuf" for a in arrays.values()):  # complex numbers would lose their imaginary part, text be parsed
+        kinds = {key: str(a.dtype) for key, a in arrays.items() if a.dtype.kind not in "iuf"}
+        raise TrajectoryError(f"every array (but name and interpolation) must hold real numbers (integer or float), got {kinds}")
+    values = np.column_stack([a.astype(float) for a in arrays.values()])
     return list(arrays), values, meta

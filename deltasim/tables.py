@@ -14,11 +14,14 @@ the row cap.
 from __future__ import annotations
 
 import os
+import stat
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from deltasim.config import file_kind
 from deltasim.errors import user_file
 
 MAX_TABLE_BYTES = 512 * 2**20
@@ -78,12 +81,13 @@ def read_table(path: str | os.PathLike, what: str, error: type[Exception], max_b
         of fields or a field that is not a number (the message gives its line), or no rows.
     """
     path = Path(path)
-    if path.is_dir():
-        raise error(f"{what} {path} is a folder, not a file")
     try:
-        size = path.stat().st_size
+        info = path.stat()
     except OSError as exc:
         raise error(f"cannot read {what} {path}: {exc.strerror or exc}") from None
+    if not stat.S_ISREG(info.st_mode):  # a FIFO without a writer blocks for ever, a device never ends
+        raise error(f"{what} {path} is {file_kind(info.st_mode)}, not a regular file; deltasim reads inputs of known size")
+    size = info.st_size
     if size > max_bytes:
         raise error(f"{what} {path}: {size} bytes is larger than the {max_bytes} bytes a {what} may be")
     comments: list[str] = []
@@ -107,8 +111,10 @@ def read_table(path: str | os.PathLike, what: str, error: type[Exception], max_b
                 names, delimiter = _split_header(header)
                 _check_names(names, path, what, error, line_no)
                 try:
-                    values = np.loadtxt(f, delimiter=delimiter, comments=COMMENT_MARKS, ndmin=2, max_rows=max_rows + 1, dtype=float)
-                except ValueError:
+                    with warnings.catch_warnings():  # "input contained no data": said below, in the file's words
+                        warnings.simplefilter("ignore", UserWarning)
+                        values = np.loadtxt(f, delimiter=delimiter, comments=COMMENT_MARKS, ndmin=2, max_rows=max_rows + 1, dtype=float)
+                except (ValueError, MemoryError):  # a bad field, or a row so long numpy cannot allocate its table
                     raise error(f"{what} {path}: {_first_bad_row(path, line_no, len(names), delimiter)}") from None
             except UnicodeDecodeError as exc:
                 raise error(f"{what} {path} is not UTF-8 text: {exc.reason} at byte {exc.start}") from None

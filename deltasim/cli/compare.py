@@ -9,6 +9,7 @@ figure and a JSON file in ``--out`` (docs/migrating-from-adams.md).
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 from deltasim.cli.common import ExitCode, output_folder, path_type
@@ -26,6 +27,17 @@ def _numbers(kind: type, count: int = 3):
             raise argparse.ArgumentTypeError(f"expected {count} comma-separated numbers, got {text!r}")
         return values
     return parse
+
+
+def _times(text: str) -> tuple[float, ...]:
+    """``--jump-times``: finite times in seconds, comma-separated."""
+    try:
+        values = tuple(float(v) for v in text.replace(" ", "").split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated times in s, got {text!r}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"every time must be a finite number of s, got {text!r}")
+    return values
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -60,7 +72,7 @@ def add_parser(sub) -> None:
     p.add_argument("--exclude-jumps", type=float, default=0.0, metavar="MS",
                    help="leave out ±MS ms around every acceleration jump of the motion (from the side that has accelerations, or --jump-times) "
                         "(default 0: none)")
-    p.add_argument("--jump-times", type=lambda text: tuple(float(v) for v in text.split(",")), metavar="S,S,...",
+    p.add_argument("--jump-times", type=_times, metavar="S,S,...",
                    help="the motion's acceleration jumps (s), for --exclude-jumps when neither side carries accelerations")
     p.add_argument("--out", type=path_type, default=Path("runs"), help="folder of the figure and the JSON (default %(default)s)")
     p.add_argument("--no-figure", action="store_true", help="write the JSON only")
@@ -69,12 +81,18 @@ def add_parser(sub) -> None:
 
 def handle(args: argparse.Namespace) -> ExitCode:
     """Read both, compare, print the table, write the figure and the JSON."""
-    import math
-
     from deltasim.comparison import SeriesOptions, compare, format_comparison, plot_comparison, read_series
     from deltasim.errors import ConfigError
-    from deltasim.outputs import inside, safe_label, write_json
+    from deltasim.outputs import check_destination, inside, safe_label, write_json
 
+    if args.dt_ms is not None and not (math.isfinite(args.dt_ms) and args.dt_ms > 0):
+        raise ConfigError(f"--dt-ms must be a positive number, got {args.dt_ms}")
+    if not (math.isfinite(args.exclude_jumps) and args.exclude_jumps >= 0):
+        raise ConfigError(f"--exclude-jumps must be a number of ms >= 0, got {args.exclude_jumps}")
+    folder = output_folder(args.out)
+    stem = f"compare_{safe_label(Path(args.a).stem, 48)}_vs_{safe_label(Path(args.b).stem, 48)}"
+    for suffix in (".json",) + (() if args.no_figure else (".png",)):  # before the work, not after it
+        check_destination(inside(folder, stem + suffix))
     sides = []
     for side in ("a", "b"):
         shift = getattr(args, f"{side}_shift_ms")
@@ -83,14 +101,8 @@ def handle(args: argparse.Namespace) -> ExitCode:
                                 sign=getattr(args, f"{side}_sign"), order=getattr(args, f"{side}_order"),
                                 shift_s=shift * 1e-3 if math.isfinite(shift) else shift, flags=f"--{side}-")
         sides.append(read_series(getattr(args, side), args.quantity, options))
-    if args.dt_ms is not None and not (math.isfinite(args.dt_ms) and args.dt_ms > 0):
-        raise ConfigError(f"--dt-ms must be a positive number, got {args.dt_ms}")
-    if not (math.isfinite(args.exclude_jumps) and args.exclude_jumps >= 0):
-        raise ConfigError(f"--exclude-jumps must be a number of ms >= 0, got {args.exclude_jumps}")
     result = compare(sides[0], sides[1], None if args.dt_ms is None else args.dt_ms * 1e-3, args.exclude_jumps * 1e-3, args.jump_times)
     print(format_comparison(result))
-    folder = output_folder(args.out)
-    stem = f"compare_{safe_label(Path(args.a).stem, 48)}_vs_{safe_label(Path(args.b).stem, 48)}"
     print(f"json:    {write_json(inside(folder, f'{stem}.json'), result.to_dict())}")
     if not args.no_figure:
         print(f"figure:  {plot_comparison(result, inside(folder, f'{stem}.png'))}")

@@ -38,30 +38,37 @@ def handle(args: argparse.Namespace) -> ExitCode:
     """Compute, write the three files, print the per-joint summary."""
     import math
 
+    from deltasim.effects import Payload
     from deltasim.errors import ConfigError
     from deltasim.inverse_dynamics import KNOT_SPACING_M, motor_torques, write_torques
     from deltasim.motion import resolve_motion
-    from deltasim.outputs import check_name
+    from deltasim.outputs import check_destination, check_name, inside
     from deltasim.plant import DeltaPlant, route_mujoco_warnings_to_logging
     from deltasim.robot.folder import is_authors_robot, robot_folder
+    from deltasim.sampled import MAX_SAMPLES
     from deltasim.trajectory import joint_reference
 
     route_mujoco_warnings_to_logging()
-    if not (math.isfinite(args.payload_kg) and args.payload_kg >= 0):
-        raise ConfigError(f"--payload-kg must be a number >= 0, got {args.payload_kg}")
+    Payload(mass_kg=args.payload_kg)  # its range, in a run's words
     if not (math.isfinite(args.dt_ms) and 0.01 <= args.dt_ms <= 1000):
         raise ConfigError(f"--dt-ms must be a period from 0.01 to 1000 ms, got {args.dt_ms}")
     robot = robot_folder(args.robot)
     plant = DeltaPlant(robot.geometry, model_dir=robot.path, payload_kg=args.payload_kg)
     motion = resolve_motion(args.traj, plant.kinematics, allow_stops=args.allow_stops)
-    started = time.perf_counter()
-    reference = joint_reference(motion, plant.kinematics, dt_s=args.dt_ms * 1e-3)
-    result = motor_torques(plant, reference, 0.0 if args.exact else KNOT_SPACING_M)
-    elapsed = time.perf_counter() - started
+    samples = int(motion.duration_s / (args.dt_ms * 1e-3)) + 1
+    if samples > MAX_SAMPLES:
+        raise ConfigError(f"{motion.name}: {motion.duration_s:.6g} s at --dt-ms {args.dt_ms:g} is {samples} samples; at most {MAX_SAMPLES} "
+                          "(about 1 kB of memory each): a longer --dt-ms")
     shipped = is_authors_robot(robot)
     stem = f"{motion.name}_torques" + (f"_payload{args.payload_kg:g}kg" if args.payload_kg else "") + ("" if shipped else f"_robot-{robot.name}")
     check_name(stem, "output name", ConfigError)
     folder = output_folder(args.out)
+    for suffix in (".csv", ".json") + (() if args.no_figure else (".png",)):  # before the work, not after it
+        check_destination(inside(folder, stem + suffix))
+    started = time.perf_counter()
+    reference = joint_reference(motion, plant.kinematics, dt_s=args.dt_ms * 1e-3)
+    result = motor_torques(plant, reference, 0.0 if args.exact else KNOT_SPACING_M)
+    elapsed = time.perf_counter() - started
     identity = {"robot": {"name": robot.name, "hash": robot.hash, "path": None if shipped else str(robot.path)},
                 "trajectory": motion.to_dict(), "sample_period_s": args.dt_ms * 1e-3,
                 "method": "MuJoCo at every sample" if args.exact else f"MuJoCo at knots every {KNOT_SPACING_M * 1e3:g} mm of travel, splined"}
