@@ -374,6 +374,9 @@ def test_a_mechanical_stop_and_a_non_finite_action_terminate():
     assert terminated and not truncated and "not finite" in info["termination"]
     assert reward == -env.max_step_cost - env.termination_penalty
     assert np.all(np.isfinite(obs)) and env.loop.recorder.steps == 1
+    env.reset(seed=0)  # an infinite action too: not clipped to the limit (the box would make it full torque)
+    *_, terminated, _, info = env.step(np.array([math.inf, 0.0, 0.0]))
+    assert terminated and "not finite" in info["termination"]
 
 
 def test_actions_are_clipped_to_the_box():
@@ -514,6 +517,9 @@ def test_bad_reset_options_and_actions_are_one_line_config_errors():
     assert env.config.trajectory.name.startswith("T3")
     with pytest.raises(ConfigError, match="three torques"):
         env.step(np.zeros(2))
+    for action in (["a", "b", "c"], None, {"x": 1}, np.zeros(3, dtype=complex)):  # numpy's casting errors, in the env's words
+        with pytest.raises(ConfigError, match="an action is three numbers"):
+            env.step(action)
 
 
 def test_the_examples_of_docs_gym_md_run(capsys):

@@ -194,6 +194,12 @@ def test_bad_vector_options_are_one_line_config_errors():
     vec.reset(seed=0)
     with pytest.raises(ConfigError, match="shape"):
         vec.step(np.zeros(3))
+    with pytest.raises(ConfigError, match="actions are numbers"):
+        vec.step("abc")
+    *_, terminated, _, _ = vec.step(np.array([[np.inf, 0.0, 0.0], [0.0, 0.0, 0.0]]))  # ends as NaN would, not clipped
+    assert terminated.tolist() == [True, False]
+    with pytest.raises(ConfigError, match=r"need 7\.8 GiB of episode tables"):  # refused before numpy is asked for the memory
+        DeltaTrackingVectorEnv(10_000, max_episode_steps=3000)
 
 
 # -- copies -------------------------------------------------------------------------------------------

@@ -136,6 +136,12 @@ _DEG2_PER_RAD2 = (180.0 / math.pi) ** 2
 _RESET_OPTIONS = ("trajectory",)
 
 
+
+def _brief(value: Any) -> str:
+    """`value` for a one-line message: its repr cut to 60 characters."""
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
 class ActionMode(NameEnum):
     """What an action is."""
 
@@ -655,14 +661,18 @@ class DeltaTrackingEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         if self._done:
             raise gymnasium.error.ResetNeeded(f"{ENV_ID}: the episode has ended (or not begun): call reset()")
         k = self._k
-        a = np.asarray(action, dtype=float) if self._scale is None else np.multiply(action, self._scale, dtype=float)  # N·m
+        try:
+            a = np.asarray(action, dtype=float) if self._scale is None else np.multiply(action, self._scale, dtype=float)  # N·m
+        except (TypeError, ValueError):  # text, None, a dict ... (numpy's casting errors are TypeErrors)
+            raise ConfigError(f"{ENV_ID}: an action is three numbers, got {_brief(action)}") from None
         if a.shape != (3,):
             raise ConfigError(f"{ENV_ID}: an action is three torques (N·m), got shape {a.shape}")
         if not a.dot(a) <= self._limit_nm_squared:  # perhaps outside the box (no component can be inside this), or not finite
-            u = np.minimum(np.maximum(np.asarray(action, dtype=float), self._low), self._high)  # in the action's units
-            if not math.isfinite(u.dot(u)):
+            u = np.asarray(action, dtype=float)  # in the action's units
+            if not np.isfinite(u).all():  # before clipping, which would make an infinite torque the limit
                 return self._end_without_step(k, f"action {np.array2string(u, precision=4)} is not finite at step {k} "
                                                  f"(t = {k * CONTROL_PERIOD_S:.3f} s)")
+            u = np.minimum(np.maximum(u, self._low), self._high)
             a = u if self._scale is None else u * self._scale
         measured, measured_dot = self._measured, self._measured_dot
         if self._ctc is None:

@@ -41,6 +41,7 @@ from deltasim.envs.tracking import (
     SCREEN_CLOSURE_M2,
     SCREEN_TORQUE_NM2,
     ActionMode,
+    _brief,
     _fail,
     check_render,
     check_trajectory,
@@ -68,6 +69,17 @@ _COLUMNS = 35
 """Per env and step, one row of its episode table: the observation's reference part (t, α, α̇,
 α̈, p, ṗ, p̈), the computed-torque terms R, φ, offset, the position and velocity noise, the
 disturbance. One gather per step reads every env's row."""
+MAX_PLAN_TABLE_BYTES = 4 * 2**30
+"""The most memory the episodes' tables may take (num_envs x steps x 35 float64)."""
+
+
+def _plan_table(num_envs: int, rows: int) -> np.ndarray:
+    """The zeroed (num_envs, rows, 35) episode table, or a `ConfigError` saying how much it would need."""
+    need = num_envs * rows * _COLUMNS * 8
+    if need > MAX_PLAN_TABLE_BYTES:
+        raise _fail("num_envs", f"{num_envs} envs of {rows - 1} steps need {need / 2**30:.1f} GiB of episode tables; at most "
+                                f"{MAX_PLAN_TABLE_BYTES / 2**30:.0f} GiB: fewer envs or shorter episodes (max_episode_steps)")
+    return np.zeros((num_envs, rows, _COLUMNS))
 
 
 class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
@@ -142,7 +154,7 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
         self.actuators = BatchActuators(n, self.dt, self.sampler.max_delay_steps())
 
         # Per env: its episode table (rows 0..its last step), step, measurement, sums of eq. (43)-(46).
-        self._table = np.zeros((n, (self.limit or 1) + 1, _COLUMNS))
+        self._table = _plan_table(n, (self.limit or 1) + 1)
         self._plans: OrderedDict[Motion, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._starts: dict[tuple[float, ...], np.ndarray] = {}
         self._k = np.zeros(n, dtype=int)
@@ -236,7 +248,7 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
         last = n if self.limit is None else min(n, self.limit * self.frame_skip)
         rows = last + 1
         if rows > self._table.shape[1]:  # a longer episode than any before (no step limit)
-            grown = np.zeros((self.num_envs, rows, _COLUMNS))
+            grown = _plan_table(self.num_envs, rows)
             grown[:, : self._table.shape[1]] = self._table
             self._table = grown
         table = self._table[i]
@@ -323,13 +335,21 @@ class DeltaTrackingVectorEnv(gymnasium.vector.VectorEnv):
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """Apply each env's action for `frame_skip` control periods (see the module docstring for autoreset)."""
         n_envs = self.num_envs
-        a = np.array(actions, dtype=float)  # a copy: the caller's array is left alone
+        try:
+            a = np.array(actions, dtype=float)  # a copy: the caller's array is left alone
+        except (TypeError, ValueError):  # text, None, ragged lists ...
+            raise ConfigError(f"{ENV_ID}: actions are numbers, shape ({n_envs}, 3), got {_brief(actions)}") from None
         if a.shape != (n_envs, 3):
             raise ConfigError(f"{ENV_ID}: actions are three torques per env, shape ({n_envs}, 3), got {a.shape}")
         resetting = self._autoreset.copy() if self.autoreset_mode == AutoresetMode.NEXT_STEP else np.zeros(n_envs, dtype=bool)
         if np.any(self._done & ~resetting):
             raise gymnasium.error.ResetNeeded(f"{ENV_ID}: env(s) {np.flatnonzero(self._done & ~resetting).tolist()} ended: reset them")
+        bad = None if math.isfinite(float(a.sum())) else ~np.isfinite(a).all(axis=1)
+        if bad is not None:  # an infinite action ends its episode as NaN does (below), not clipped to the limit
+            kept = a[bad]
         np.clip(a, -self._box, self._box, out=a)
+        if bad is not None:
+            a[bad] = kept
         rewards, terminated, truncated, reasons = self._control_step(a, resetting)
         frozen = resetting | terminated | truncated
         for _ in range(self.frame_skip - 1):  # the same action held; an env that ended within the step waits
