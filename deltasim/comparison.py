@@ -108,21 +108,33 @@ def read_series(path: str | os.PathLike, quantity: str = Quantity.TORQUE.value, 
 
 
 def _from_log(path: Path, quantity: str, options: SeriesOptions):
-    from deltasim.logs.reader import read_run
+    from deltasim.logs.reader import fold_steps
 
     o = options
     if o.columns is not None or o.time_column is not None or o.unit is not None or o.time_unit is not None:
         raise ConfigError(f"{path}: a deltasim log has its own fields and units; "
                           f"{o.flags}columns, {o.flags}time, {o.flags}unit and {o.flags}time-unit are for tables")
-    run = read_run(path)
-    if len(run) < 2:
+    # Only the fields compared, a chunk at a time (an hour's log whole would need about 20 GB).
+    compared = ("applied_torque_nm", "torque_nm") if quantity == Quantity.TORQUE else ("alpha_rad",)
+    fields: tuple[str, ...] = (*compared, "reference_alpha_ddot_rad_s2")
+    blocks: dict[str, list[np.ndarray]] = {}
+
+    def keep(block) -> None:
+        if block is None:  # the reader starts over
+            blocks.clear()
+            return
+        for name in ("time_s", *fields):
+            blocks.setdefault(name, []).append(np.array(block[name], float))
+
+    fold_steps(path, keep, fields)
+    series = {name: np.concatenate(parts) for name, parts in blocks.items()}
+    if len(series.get("time_s", ())) < 2:
         raise LogError(f"{path}: fewer than 2 control steps logged")
-    if quantity == Quantity.TORQUE:
-        field = "applied_torque_nm" if np.all(np.isfinite(run.applied_torque_nm)) else "torque_nm"  # logs from before the applied torque
+    if quantity == Quantity.TORQUE:  # logs from before the applied torque carry the commanded one only
+        field = "applied_torque_nm" if np.all(np.isfinite(series["applied_torque_nm"])) else "torque_nm"
     else:
         field = "alpha_rad"
-    values = np.asarray(getattr(run, field), float)
-    return np.asarray(run.time_s, float), values, np.asarray(run.reference_alpha_ddot_rad_s2, float), (field,), "log"
+    return series["time_s"], series[field], series["reference_alpha_ddot_rad_s2"], (field,), "log"
 
 
 def _from_table(path: Path, quantity: str, options: SeriesOptions):

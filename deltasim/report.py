@@ -406,6 +406,13 @@ def plot_condition(job: FigureJob) -> list[Path]:
         runs[(trajectory, controller)] = read_run(job.out_dir / name)
     trajectories = job.trajectories
     ncol = len(trajectories)
+    # The built-in controllers in their colours, then plug-ins (the batch's --ctrl FILE.py:NAME) in others.
+    present = list(dict.fromkeys(controller for _, controller, _ in job.logs))
+    order = [c for c in Controller.values() if c in present] + [c for c in present if c not in Controller.values()]
+    plugins = [c for c in order if c not in _COLORS]
+    color = {**_COLORS, **{c: f"C{(2 + i) % 10}" for i, c in enumerate(plugins)}}
+    linestyle = {**_LINESTYLES, **{c: ("--", ":")[i % 2] for i, c in enumerate(plugins)}}
+    legend_label = {**_CONTROLLER_LABELS, **{c: c for c in plugins}}
     figure_dir = job.out_dir / FIGURES_DIR
     with user_file(figure_dir, "create the folder"):
         figure_dir.mkdir(parents=True, exist_ok=True)
@@ -432,15 +439,15 @@ def plot_condition(job: FigureJob) -> list[Path]:
         ax = fig.add_subplot(1, ncol, c + 1, projection="3d")
         ax.computed_zorder = False  # draw in zorder, not by depth: the dashed reference stays on top
         reference = None
-        for ctrl in Controller.values():
+        for ctrl in order:
             run = runs.get((t, ctrl))
             if run is None:
                 continue
             if reference is None:
                 reference = run.reference_position_mm[::_stride(run)]
             p = run.platform_position_mm[::_stride(run)]
-            ax.plot(p[:, 0], p[:, 1], p[:, 2], color=_COLORS[ctrl], ls=_LINESTYLES[ctrl], lw=1.2, zorder=2,
-                    label=_CONTROLLER_LABELS[ctrl])
+            ax.plot(p[:, 0], p[:, 1], p[:, 2], color=color[ctrl], ls=linestyle[ctrl], lw=1.2, zorder=2,
+                    label=legend_label[ctrl])
         if reference is not None:
             ax.plot(reference[:, 0], reference[:, 1], reference[:, 2], "k--", lw=0.9, zorder=3, label="reference")
         ax.set_title(t)
@@ -455,15 +462,15 @@ def plot_condition(job: FigureJob) -> list[Path]:
     def grid(kind, ylabel, values):
         fig, axes = plt.subplots(3, ncol, sharex="col", figsize=(4.6 * ncol, 6.2), squeeze=False)
         for c, t in enumerate(trajectories):
-            for ctrl in reversed(Controller.values()):  # FOPID drawn last, on top
+            for ctrl in reversed(order):  # FOPID drawn last, on top
                 run = runs.get((t, ctrl))
                 if run is None:
                     continue
                 k = _stride(run)
                 y = values(run)[::k]
                 for i in range(3):
-                    axes[i][c].plot(run.time_s[::k], y[:, i], color=_COLORS[ctrl], ls=_LINESTYLES[ctrl], lw=0.8, alpha=0.85,
-                                    label=_CONTROLLER_LABELS[ctrl])
+                    axes[i][c].plot(run.time_s[::k], y[:, i], color=color[ctrl], ls=linestyle[ctrl], lw=0.8, alpha=0.85,
+                                    label=legend_label[ctrl])
             axes[0][c].set_title(t)
             axes[-1][c].set_xlabel("t [s]")
             for i in range(3):

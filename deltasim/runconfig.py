@@ -22,6 +22,7 @@ parameters were read from aside (their contents are compared): `setting_differen
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import platform as _platform
 from collections.abc import Mapping
@@ -72,7 +73,8 @@ def _source_label(source: str) -> str:
 
 
 def run_stem(trajectory: str, controller: str, scenario: str = DEFAULT_SCENARIO, gains: str = DEFAULT_GAINS,
-             parameters: str = DEFAULT_PARAMETERS, seed: int | None = None, robot: str | None = None) -> str:
+             parameters: str = DEFAULT_PARAMETERS, seed: int | None = None, robot: str | None = None,
+             controller_args: str | None = None) -> str:
     """The file stem of a run: ``<trajectory>_<controller>`` plus a suffix for every non-default setting.
 
     Parameters
@@ -87,6 +89,10 @@ def run_stem(trajectory: str, controller: str, scenario: str = DEFAULT_SCENARIO,
         seed 0, the default, is left out too).
     robot
         The robot folder's name, or None for the authors' delta.
+    controller_args
+        A plug-in's ``--ctrl-args`` (JSON), labelled by the first 8 hex digits of the sha256 of
+        its canonical form (keys sorted), so that two runs of one plug-in with other arguments
+        are two runs; None or ``{}``: none.
 
     Examples
     --------
@@ -94,6 +100,8 @@ def run_stem(trajectory: str, controller: str, scenario: str = DEFAULT_SCENARIO,
     ('T1_fopid', 'T1_fopid_payload', 'T1_fopid_noise_seed3')
     >>> run_stem("T1", "fopid", gains="tuned", parameters="deltasim/data/parameters/physical_T1.json")
     'T1_fopid_gains-tuned_model-physical_T1'
+    >>> run_stem("T1", "PDGravity", controller_args='{"parameters": "authors"}')
+    'T1_PDGravity_args-072ad4e4'
     """
     parts = [check_name(str(trajectory), "trajectory name"), check_name(str(controller), "controller name")]
     if str(scenario) != DEFAULT_SCENARIO:
@@ -106,6 +114,10 @@ def run_stem(trajectory: str, controller: str, scenario: str = DEFAULT_SCENARIO,
         parts.append(f"model-{_source_label(parameters)}")
     if robot is not None:
         parts.append(f"robot-{check_name(str(robot), 'robot name')}")
+    arguments = parse_controller_args(controller_args)
+    if arguments:
+        canonical = json.dumps(arguments, sort_keys=True, separators=(",", ":"))
+        parts.append(f"args-{hashlib.sha256(canonical.encode()).hexdigest()[:8]}")
     return "_".join(parts)
 
 
@@ -170,7 +182,8 @@ class RunConfig:
         return run_stem(self.trajectory.name, self.controller_spec.label, self.scenario.condition,
                         self.gains_source if builtin else GainsPreset.PAPER.value, parameters,
                         seed=self.seed if self.scenario.draws_random_numbers else None,
-                        robot=self.robot.name if self.robot_dir else None)
+                        robot=self.robot.name if self.robot_dir else None,
+                        controller_args=None if builtin else self.controller_args)
 
     # -- its controller, resolved
     def ctc_parameters(self, plant: DeltaPlant | None = None) -> ParameterSet:

@@ -948,7 +948,7 @@ def fold_steps(path: str | os.PathLike, fold, fields: Iterable[str] | None = Non
     """Call ``fold(block)`` for the steps of a log in order, a block (about a chunk's steps) at a
     time, in memory independent of the log's length; returns the log's `LogSummary`.
 
-    ``block`` maps ``"time_s"`` (m,) and each field name asked for (`deltasim.record.FIELDS`;
+    ``block`` maps ``"time_s"`` (m,), always, and each field name asked for (`deltasim.record.FIELDS`;
     default all) to its values, (m, *shape); a value that was non-finite when written reads as
     NaN, as does an optional field absent from an older log. `fold` may be called again from the
     first step if the log's index turns out not to account for every message (it then sees the
@@ -961,7 +961,7 @@ def fold_steps(path: str | os.PathLike, fold, fields: Iterable[str] | None = Non
     """
     name = os.fspath(path)
     wanted = tuple(FIELDS) if fields is None else tuple(f for f in FIELDS if f.name in set(fields))
-    unknown = set(fields or ()) - {f.name for f in FIELDS}
+    unknown = set(fields or ()) - {f.name for f in FIELDS} - {"time_s"}  # the time is in every block
     if unknown:
         raise ValueError(f"fold_steps: unknown field(s) {sorted(unknown)}")
 
