@@ -112,8 +112,8 @@ class LiveAddress:
             host = text
         else:
             host = text
-        if not port_text.isdigit() or not 0 <= int(port_text) <= 65535:
-            raise ConfigError(f"--live {text!r}: the port must be a whole number in [0, 65535], got {port_text!r}")
+        if not port_text.isdigit() or not 1 <= int(port_text) <= 65535:  # 0 (any free port) could not be announced before the run
+            raise ConfigError(f"--live {text!r}: the port must be a whole number in [1, 65535], got {port_text!r}")
         return cls(host, int(port_text))
 
     @property

@@ -90,7 +90,10 @@ def handle(args: argparse.Namespace) -> ExitCode:
     progress = progress_bar(config.run_name, not args.quiet and sys.stderr.isatty())
     with files.lock(), _watchers(args, plant, trajectory.duration_s, progress) as progress:
         if live is not None:
-            live.check_available()
+            live.check_available()  # then the warning, if any: an address that fails is one line
+            if not live.address.is_loopback:
+                print(f"deltasim: warning: --live {live.address.host}: the live server accepts connections from other machines "
+                      "(the Foxglove WebSocket protocol has no authentication)", file=sys.stderr)
             print(f"deltasim: live: {live.url} (in Foxglove: Open connection -> Foxglove WebSocket)", file=sys.stderr, flush=True)
         result = simulate_into(files, config, settings, plant=plant, progress=progress, live=live)
         log_path, metrics_path = files.log, files.metrics
@@ -133,16 +136,12 @@ class _ViewAction(argparse.Action):
 
 
 def _live_stream(text: str | None, paced: bool):
-    """The `LiveStream` of ``--live`` (None without it); a warning line when others can connect."""
+    """The `LiveStream` of ``--live`` (None without it)."""
     if text is None:
         return None
     from deltasim.live import LiveAddress, LiveStream
 
-    address = LiveAddress.parse(text)
-    if not address.is_loopback:
-        print(f"deltasim: warning: --live {address.host}: the live server accepts connections from other machines "
-              "(the Foxglove WebSocket protocol has no authentication)", file=sys.stderr)
-    return LiveStream(address, paced)
+    return LiveStream(LiveAddress.parse(text), paced)
 
 
 @contextmanager
