@@ -5,6 +5,7 @@ Short trajectories keep this file to a few seconds of simulation (1.6 s of motio
 """
 
 import ast
+import hashlib
 import importlib.util
 import json
 import math
@@ -164,7 +165,8 @@ def test_both_examples_run_in_deltasim_run_and_batch(tmp_path, capsys):
     short.write_text(json.dumps(SHORT_DICT))
     assert main(["run", "--traj", str(short), "--ctrl", PD, "--ctrl-args", '{"kp_nm_rad": 600, "kd_nms_rad": 25}',
                  "--out", str(tmp_path / "run"), "--quiet"]) == 0
-    metrics = json.loads((tmp_path / "run" / "short_PDGravity.metrics.json").read_text())
+    args_label = hashlib.sha256(b'{"kd_nms_rad":25,"kp_nm_rad":600}').hexdigest()[:8]  # --ctrl-args name the run
+    metrics = json.loads((tmp_path / "run" / f"short_PDGravity_args-{args_label}.metrics.json").read_text())
     assert metrics["complete"] and max(metrics["indexes"]["rmse_joint"].values()) < 0.05
     out = tmp_path / "batch"
     assert main(["batch", "--traj", str(short), "--ctrl", "fopid", "iopid", PD, SMC, "--condition", "nominal",

@@ -28,7 +28,8 @@ def _spec(name: str) -> str:
 def test_a_plugin_tracks_through_the_plain_interface(tmp_path):
     log = tmp_path / "pd.mcap"
     r = simulate(RunConfig(SHORT, _spec("PDGravity"), controller_args='{"kp": 6400, "kd": 160}'), log_path=log)
-    assert r.config.run_name == "short_PDGravity"
+    # The arguments are in the name: the sha256 of their JSON with sorted keys, 8 hex digits.
+    assert r.config.run_name == "short_PDGravity_args-" + hashlib.sha256(b'{"kd":160,"kp":6400}').hexdigest()[:8]
     assert max(r.indexes["rmse_joint"].values()) < 0.5  # deg: a PD with gravity compensation follows
     run = read_run(log)
     spec = run.metadata["controller_spec"]
