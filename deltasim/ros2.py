@@ -254,6 +254,9 @@ def urdf_of_model(model, model_dir: str | os.PathLike, name: str = "delta") -> s
     return '<?xml version="1.0"?>\n' + ET.tostring(robot, encoding="unicode") + "\n"
 
 
+STEP_TOPICS = ("/state", "/control", "/tf")
+"""The log's channels a bag is made of, in the order a step writes them (ties in time keep it)."""
+
 # -- export -------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class BagSummary:
@@ -281,7 +284,7 @@ def _log_messages(path: Path, topics: tuple[str, ...]) -> Iterator[tuple[str, in
         except (McapError, orjson.JSONDecodeError, ValueError, EOFError) as exc:
             raise LogError(f"{path}: cannot be read message by message ({type(exc).__name__}: "
                            f"{str(exc).splitlines()[0] if str(exc) else 'no detail'}); "
-                           "a log cut short needs `mcap recover` first") from None
+                           "the log may be damaged") from None
 
 
 def _check_output(log: Path, out: Path) -> None:
@@ -297,7 +300,8 @@ def export_ros2(log_path: str | os.PathLike, out_path: str | os.PathLike, robot_
     Parameters
     ----------
     log_path
-        A run log (`deltasim run`); complete, or closed early (a diverged or interrupted run).
+        A run log (`deltasim run`); complete, closed early (a diverged or interrupted run), or
+        never closed (a killed run: the steps it holds).
     out_path
         The bag, ending in ``.mcap``; its folder is created if needed, and nothing is written
         outside it (a temporary file there, renamed onto `out_path` when whole).
@@ -314,7 +318,7 @@ def export_ros2(log_path: str | os.PathLike, out_path: str | os.PathLike, robot_
     from mcap.writer import CompressionType, Writer
     from mcap_ros2._dynamic import serialize_dynamic
 
-    from deltasim.logs.reader import list_channels, read_metadata
+    from deltasim.logs.reader import for_each_message, has_summary, list_channels, read_metadata
     from deltasim.outputs import output_folder, publishing
     from deltasim.replay import plant_of_log, read_log
     from deltasim.robot.folder import robot_of_run
@@ -359,7 +363,9 @@ def export_ros2(log_path: str | os.PathLike, out_path: str | os.PathLike, robot_
         write(DESCRIPTION_TOPIC, 0, {"data": description})
         pending_state: dict[int, dict] = {}
         static_sent = False
-        for topic, t_ns, document in _log_messages(log, ("/state", "/control", "/tf")):
+
+        def on_message(topic: str, t_ns: int, document: dict) -> None:
+            nonlocal last_ns, static_sent
             last_ns = max(last_ns, t_ns)
             if topic == "/tf":
                 transforms = document["transforms"]
@@ -372,7 +378,7 @@ def export_ros2(log_path: str | os.PathLike, out_path: str | os.PathLike, robot_
             else:  # /control: the step's state came just before (same time)
                 state = pending_state.pop(t_ns, None)
                 if state is None:
-                    continue
+                    return
                 torque = document.get("applied_torque_nm") or document["torque_nm"]  # older logs lack the applied torque
                 write(CLOCK_TOPIC, t_ns, {"clock": _stamp(t_ns)})
                 write(JOINT_STATES_TOPIC, t_ns, {
@@ -380,6 +386,20 @@ def export_ros2(log_path: str | os.PathLike, out_path: str | os.PathLike, robot_
                     "position": _floats(state["alpha_rad"]), "velocity": _floats(state["alpha_dot_rad_s"]),
                     "effort": [-v for v in _floats(torque)],  # the motors' gear is -1: τ lifts, α points down
                 })
+
+        if has_summary(log):  # closed: mcap's reader, in log-time order through the index
+            for topic, t_ns, document in _log_messages(log, STEP_TOPICS):
+                on_message(topic, t_ns, document)
+        else:  # cut short (killed, a full disk): the messages it holds, chunk by chunk
+            def decoded(topic: str, t_ns: int, payload: bytes) -> None:
+                try:
+                    document = orjson.loads(payload)
+                except orjson.JSONDecodeError as exc:
+                    raise LogError(f"{log}: a {topic} message is not valid JSON: {exc}") from None
+                on_message(topic, t_ns, document)
+
+            for_each_message(log, STEP_TOPICS, decoded)
+
         writer.finish()
     return BagSummary(out, counts, last_ns / _NS_PER_S)
 

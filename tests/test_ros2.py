@@ -213,3 +213,22 @@ def test_a_diverged_run_exports_the_steps_its_log_holds(tmp_path):
     _, messages = read_bag(tmp_path / "boom_ros2.mcap", Stores.ROS2_JAZZY)
     last = [m for topic, _, m in messages if topic == "/joint_states"][-1]
     np.testing.assert_array_equal(last.position, run.alpha_rad[-1])
+
+
+def test_a_log_never_closed_exports_the_steps_it_holds(bag, tmp_path):
+    # A killed run's log has no summary (cut mid-chunk here): the bag holds its steps, in order,
+    # each equal to what the log reader reads of the cut file.
+    log, _, _ = bag
+    cut = tmp_path / "killed.partial.mcap"
+    data = log.read_bytes()
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    run = read_run(cut)
+    assert not run.complete and 10 < len(run)
+    summary = export_ros2(cut, tmp_path / "killed_ros2.mcap")
+    assert summary.counts["/joint_states"] == summary.counts["/clock"] == len(run)
+    _, messages = read_bag(tmp_path / "killed_ros2.mcap", Stores.ROS2_JAZZY)
+    joints = [(t, m) for topic, t, m in messages if topic == "/joint_states"]
+    assert [t for t, _ in joints] == sorted(t for t, _ in joints)
+    np.testing.assert_array_equal(np.array([m.position for _, m in joints]), run.alpha_rad)
+    np.testing.assert_array_equal(np.array([m.effort for _, m in joints]), -run.applied_torque_nm)
+    assert summary.counts["/tf"] > 0 and summary.counts["/tf_static"] == 1

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from deltasim.cli.common import ExitCode, add_robot_argument, path_type
@@ -26,7 +27,13 @@ def handle(args: argparse.Namespace) -> ExitCode:
     from deltasim.ros2 import MESSAGE_TYPES, export_ros2
 
     route_mujoco_warnings_to_logging()
-    summary = export_ros2(Path(args.log), Path(args.out), robot_dir=args.robot)
+    from deltasim.logs.reader import read_log_summary
+
+    log = Path(args.log)
+    summary = export_ros2(log, Path(args.out), robot_dir=args.robot)  # a bad log or --out: its one line
+    held = read_log_summary(log)
+    if not held.complete:
+        print(f"deltasim: note: {log} is incomplete ({held.reason}); the bag holds the {held.steps} steps it holds", file=sys.stderr)
     print(f"bag:     {summary.path} ({summary.duration_s:.3f} s of simulation time)")
     for topic, count in summary.counts.items():
         print(f"  {topic:<20} {MESSAGE_TYPES[topic]:<28} {count} messages")

@@ -944,6 +944,52 @@ class _Steps(_Span):
         self.fold(block)
 
 
+class _InTimeOrder(_Consumer):
+    """Hands each chunk's messages of `topics` to `handle`, sorted by log time (ties in `topics`' order)."""
+
+    def __init__(self, name: str, topics: tuple[str, ...], handle) -> None:
+        self.name, self.rank, self.handle = name, {topic: i for i, topic in enumerate(topics)}, handle
+        self.started = False
+
+    def restart(self) -> None:
+        if self.started:  # the index did not account for every message, after some were handed on
+            raise LogError(f"{self.name}: its index does not account for every message; cannot stream it in time order")
+
+    def take(self, collect: _Collector) -> None:
+        batch = []
+        for cid, messages in collect.messages.items():
+            channel = collect.channels.get(cid)
+            if channel is not None and channel.topic in self.rank and messages.times:
+                rank = self.rank[channel.topic]
+                batch += [(t, rank, channel.topic, data) for t, data in zip(messages.times, messages.data)]
+            del messages.times[:]
+            messages.data.clear()
+        batch.sort(key=lambda m: (m[0], m[1]))
+        self.started = self.started or bool(batch)
+        for t, _, topic, data in batch:
+            self.handle(topic, t, data)
+
+
+def for_each_message(path: str | os.PathLike, topics: Iterable[str], handle) -> None:
+    """Call ``handle(topic, log_time_ns, payload)`` for the messages of `topics`, a chunk at a time
+    (memory independent of the log's length), each chunk's in log-time order; a log cut short (never
+    closed: killed, its disk full) gives the messages it holds.
+
+    Raises
+    ------
+    LogError
+        As `read_run`.
+    """
+    wanted = tuple(topics)
+    _scan(path, topics=wanted, consumer=_InTimeOrder(os.fspath(path), wanted, handle))
+
+
+def has_summary(path: str | os.PathLike) -> bool:
+    """True when the log ends in a summary section (it was closed; a cut log has none)."""
+    with _LogFile(path) as log:
+        return _read_summary(log) is not None
+
+
 def fold_steps(path: str | os.PathLike, fold, fields: Iterable[str] | None = None) -> LogSummary:
     """Call ``fold(block)`` for the steps of a log in order, a block (about a chunk's steps) at a
     time, in memory independent of the log's length; returns the log's `LogSummary`.
