@@ -33,7 +33,7 @@ def handle(args: argparse.Namespace) -> ExitCode:
     summary = export_ros2(log, Path(args.out), robot_dir=args.robot)  # a bad log or --out: its one line
     held = read_log_summary(log)
     if not held.complete:
-        print(f"deltasim: note: {log} is incomplete ({held.reason}); the bag holds the {held.steps} steps it holds", file=sys.stderr)
+        print(f"deltasim: note: {log} is incomplete ({held.reason}); the bag has the {held.steps} steps it holds", file=sys.stderr)
     print(f"bag:     {summary.path} ({summary.duration_s:.3f} s of simulation time)")
     for topic, count in summary.counts.items():
         print(f"  {topic:<20} {MESSAGE_TYPES[topic]:<28} {count} messages")
