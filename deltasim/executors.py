@@ -200,20 +200,36 @@ def _ignore_interrupts() -> None:
 
 
 def _interruptible(fn: Callable[[J], R], job: J) -> R:
-    """Run a job with Ctrl-C enabled, so that it stops as it would in the parent (logs closed as incomplete)."""
+    """Run a job with Ctrl-C enabled, so that it stops as it would in the parent (logs closed as
+    incomplete). A SIGTERM during the job stops it the same way, and then ends the worker as
+    SIGTERM would have (a terminated pool's worker does not outlive it)."""
     import signal
+
+    terminated: list[int] = []
+
+    def noted(signum, frame):
+        if signum == signal.SIGTERM:
+            terminated.append(signum)
 
     def interrupted(signum, frame):
         # One interrupt per job: a second one (Ctrl-C's, then the parent's forwarding it) must not
-        # cut short the clean-up the first started (closing the log as incomplete).
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        # cut short the clean-up the first started (closing the log as incomplete). A Python handler
+        # rather than SIG_IGN: a signal already caught but not yet handled would otherwise raise
+        # "signal ignored due to race condition" in the middle of that clean-up.
+        signal.signal(signal.SIGINT, noted)
+        signal.signal(signal.SIGTERM, noted)
+        noted(signum, frame)
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGINT, interrupted)
+    signal.signal(signal.SIGTERM, interrupted)
     try:
         return fn(job)
     finally:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        if terminated:
+            os.kill(os.getpid(), signal.SIGTERM)
 
 
 def default_jobs() -> int:

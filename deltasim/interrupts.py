@@ -16,29 +16,40 @@ from __future__ import annotations
 
 import signal
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from types import FrameType
+from typing import Any
 
-__all__ = ["interrupts_deferred"]
+__all__ = ["Terminated", "interrupts_deferred"]
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread of the deltasim command as Ctrl-C's KeyboardInterrupt is
+    (`deltasim.cli.main`): the command stops as on Ctrl-C, and exits 143."""
 
 
 @contextmanager
 def interrupts_deferred() -> Iterator[None]:
-    """Hold SIGINT back while the block runs, then deliver it to the previous handler (main thread
-    only, and only when that handler is a Python function; otherwise a no-op)."""
+    """Hold SIGINT and SIGTERM back while the block runs, then deliver the first that came to its
+    previous handler (main thread only, and only for a signal whose handler is a Python function;
+    otherwise a no-op)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.getsignal(signal.SIGINT)
-    if not callable(previous):  # SIG_IGN or SIG_DFL: nothing to defer to
-        yield
-        return
+    previous: dict[int, Callable[[int, FrameType | None], Any]] = {}
+    for held in (signal.SIGINT, signal.SIGTERM):
+        handler = signal.getsignal(held)
+        if callable(handler):  # SIG_IGN or SIG_DFL: nothing to defer to
+            previous[held] = handler
     seen: list[tuple[int, FrameType | None]] = []
-    signal.signal(signal.SIGINT, lambda signum, frame: seen.append((signum, frame)))
+    for deferred in previous:
+        signal.signal(deferred, lambda signum, frame: seen.append((signum, frame)))
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for restored, handler in previous.items():
+            signal.signal(restored, handler)
         if seen:
-            previous(*seen[0])
+            first, frame = seen[0]
+            previous[first](first, frame)

@@ -40,7 +40,7 @@ from deltasim.logs.writer import RunLogWriter
 from deltasim.record import BodyPoses, StepRecord, is_shared
 
 _LENGTH = struct.Struct("<Q")
-_SIGNALS_HELD = {signal.SIGINT}
+_SIGNALS_HELD = {signal.SIGINT, signal.SIGTERM}
 
 
 class RunLog:
@@ -122,6 +122,7 @@ class ForkedRunLog:
                 status = 1
                 try:
                     signal.signal(signal.SIGINT, signal.SIG_IGN)
+                    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a SIGTERM to the group is the loop's to answer: it closes the log
                     signal.pthread_sigmask(signal.SIG_SETMASK, held)
                     parent.close()
                     _serve(child, factory)

@@ -36,6 +36,7 @@ from deltasim.control.interface import PlannedController, Reference, Sensors
 from deltasim.control.plugins import load_controller, parse_controller_args
 from deltasim.errors import ConfigError, ControllerError, ControllerRaised, DeltaSimError, DivergenceError
 from deltasim.foxglove import TF_RATE_HZ
+from deltasim.interrupts import Terminated
 from deltasim.metrics import performance_indexes
 from deltasim.names import Controller, VelocitySource
 from deltasim.plant import (
@@ -599,9 +600,10 @@ def simulate_into(files: RunFiles, config: RunConfig, settings: Mapping[str, Any
         record_failure(files, config, "failed" if isinstance(exc, ControllerRaised) else "diverged", str(exc), settings)
         exc.args = (f"{exc}; partial log {files.partial_log}", *exc.args[1:])
         raise
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         if files.partial_log.exists():  # a metrics file describes a log: none without one
-            record_failure(files, config, "interrupted", "interrupted (Ctrl-C or SIGINT)", settings)
+            how = "SIGTERM" if isinstance(exc, Terminated) else "Ctrl-C or SIGINT"
+            record_failure(files, config, "interrupted", f"interrupted ({how})", settings)
         raise
     except DeltaSimError as exc:  # e.g. the disk filled up while the log was written
         if files.partial_log.exists():  # refused before the log's first byte: nothing to describe

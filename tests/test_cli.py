@@ -232,7 +232,8 @@ def test_the_import_walk_sees_every_spelling(tmp_path, monkeypatch):
 
 def test_exit_codes_are_the_documented_ones():
     assert {c.name: int(c) for c in ExitCode} == {
-        "OK": 0, "METRICS_DIFFER": 1, "INPUT": 2, "RUN_FAILED": 3, "AT_STOP": 4, "INTERNAL": 70, "INTERRUPTED": 130, "PIPE_CLOSED": 141}
+        "OK": 0, "METRICS_DIFFER": 1, "INPUT": 2, "RUN_FAILED": 3, "AT_STOP": 4, "INTERNAL": 70, "INTERRUPTED": 130, "PIPE_CLOSED": 141,
+        "TERMINATED": 143}
 
 
 def test_version(capsys):

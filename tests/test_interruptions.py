@@ -126,7 +126,7 @@ def _phase(name):
 
 
 @pytest.mark.slow(30)
-@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGKILL], ids=["SIGINT", "SIGKILL"])
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL], ids=["SIGINT", "SIGTERM", "SIGKILL"])
 @pytest.mark.parametrize("phase, delay_s", [("imports", 0.0), ("imports", 0.15), ("loop", 0.0), ("plotting", 0.0)])
 def test_a_run_stopped_by_a_signal_loses_and_mixes_nothing(complete_t1, tmp_path, signum, phase, delay_s):
     base, before, indexes = complete_t1
@@ -141,6 +141,10 @@ def test_a_run_stopped_by_a_signal_loses_and_mixes_nothing(complete_t1, tmp_path
     lines = err.strip().splitlines()
     if signum == signal.SIGINT and proc.returncode != 0:
         assert proc.returncode == ExitCode.INTERRUPTED and lines == [INTERRUPTED], err
+    elif signum == signal.SIGTERM and proc.returncode != 0:  # as Ctrl-C, once the command line has started
+        assert proc.returncode in (ExitCode.TERMINATED, -signal.SIGTERM), err
+        if proc.returncode == ExitCode.TERMINATED:
+            assert lines == [INTERRUPTED.replace("interrupted", "terminated (SIGTERM)", 1)], err
     elif signum == signal.SIGKILL and in_phase:
         assert proc.returncode == -signal.SIGKILL
     # the complete run's name holds a complete run: the earlier one, or a new one of the same settings
@@ -153,12 +157,12 @@ def test_a_run_stopped_by_a_signal_loses_and_mixes_nothing(complete_t1, tmp_path
     if partial.exists():
         run = read_run(partial)
         assert not run.complete and len(run) < 18231
-        if signum == signal.SIGINT:
-            assert "KeyboardInterrupt" in run.reason
+        if signum in (signal.SIGINT, signal.SIGTERM):
+            assert ("KeyboardInterrupt" if signum == signal.SIGINT else "Terminated") in run.reason
             assert json.loads((out / "T1_fopid.partial.metrics.json").read_text())["status"] == "interrupted"
         else:
             assert "never closed" in run.reason
-    if signum == signal.SIGINT:  # cleaned up: no lock, no hidden temporary file
+    if signum in (signal.SIGINT, signal.SIGTERM):  # cleaned up: no lock, no hidden temporary file
         assert not [name for name in now if name.startswith(".") or name.endswith(".lock")], sorted(now)
 
 
@@ -326,8 +330,10 @@ def test_a_batch_killed_during_its_report_leaves_one_batch_s_files(tmp_path):
 
 
 @pytest.mark.slow(15)
-def test_ctrl_c_in_a_terminal_stops_a_parallel_batch_in_one_line(tmp_path):
-    # Ctrl-C reaches the whole process group: the parent and its worker processes
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["Ctrl-C", "SIGTERM"])
+def test_ctrl_c_in_a_terminal_stops_a_parallel_batch_in_one_line(tmp_path, signum):
+    # Ctrl-C reaches the whole process group: the parent and its worker processes; so does a
+    # scheduler's SIGTERM at the end of a job (`timeout`, SLURM), handled the same way.
     trajectory = tmp_path / "long.json"
     trajectory.write_text(json.dumps(LONG))
     out = tmp_path / "batch"
@@ -335,12 +341,15 @@ def test_ctrl_c_in_a_terminal_stops_a_parallel_batch_in_one_line(tmp_path):
                                         "--out", str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=ENV, start_new_session=True, preexec_fn=_sigint_as_a_terminal_gives_it)
     assert _wait_for(lambda: any(out.glob("*.partial.mcap")), proc)
-    os.killpg(proc.pid, signal.SIGINT)
+    os.killpg(proc.pid, signum)
     _, err = proc.communicate(timeout=300)
-    assert proc.returncode == ExitCode.INTERRUPTED and err.strip().splitlines()[-1] == INTERRUPTED, err
-    assert [line for line in err.strip().splitlines() if not line.startswith("deltasim batch:")] == [INTERRUPTED], err
+    said = INTERRUPTED if signum == signal.SIGINT else INTERRUPTED.replace("interrupted", "terminated (SIGTERM)", 1)
+    status = ExitCode.INTERRUPTED if signum == signal.SIGINT else ExitCode.TERMINATED
+    assert proc.returncode == status and err.strip().splitlines()[-1] == said, err
+    assert [line for line in err.strip().splitlines() if not line.startswith("deltasim batch:")] == [said], err
     assert json.loads((out / "batch.json").read_text())["status"] == "running"  # marked: the batch did not finish
     assert not (out / "results.csv").exists() and not (out / "report.md").exists()
     for log in out.glob("*.mcap"):
         run = read_run(log)
         assert run.complete == (".partial" not in log.name), (log.name, run.reason)
+        assert "never closed" not in run.reason, (log.name, run.reason)  # the worker closed it, whichever signal came

@@ -27,11 +27,22 @@ INTERRUPTED_NO_LOG_MESSAGE = "deltasim: interrupted (files are written whole or 
 LOG_WRITING_COMMANDS = ("run", "batch", "campaign")
 
 
-def _interrupted_message(argv) -> str:
-    """The Ctrl-C line for the command named in `argv` (None: ``sys.argv[1:]``)."""
+def _interrupted_message(argv, signals: Sequence[int] = ()) -> str:
+    """The Ctrl-C line for the command named in `argv` (None: ``sys.argv[1:]``); SIGTERM's among
+    `signals` (those noted) says "terminated (SIGTERM)" instead of "interrupted"."""
+    import signal
+
     words = list(sys.argv[1:] if argv is None else argv)
     command = next((w for w in words if not w.startswith("-")), None)
-    return INTERRUPTED_MESSAGE if command is None or command in LOG_WRITING_COMMANDS else INTERRUPTED_NO_LOG_MESSAGE
+    line = INTERRUPTED_MESSAGE if command is None or command in LOG_WRITING_COMMANDS else INTERRUPTED_NO_LOG_MESSAGE
+    return line.replace("interrupted", "terminated (SIGTERM)", 1) if signal.SIGTERM in signals else line
+
+
+def _interrupted_status(signals: Sequence[int]) -> int:
+    """`ExitCode.TERMINATED` after a SIGTERM, else `ExitCode.INTERRUPTED`."""
+    import signal
+
+    return ExitCode.TERMINATED if signal.SIGTERM in signals else ExitCode.INTERRUPTED
 
 try:  # Ctrl-C while the command line is still being imported: one line and 130, not a traceback
     import argparse
@@ -73,47 +84,69 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     Usage errors, ``--help`` and ``--version`` end in argparse's `SystemExit` (status 2, 0, 0).
     Ctrl-C anywhere (building the parser, a handler, reporting an error) is one line and
-    `ExitCode.INTERRUPTED`. Run as the console script (`argv` None), a Ctrl-C after the command
-    has finished (while the interpreter shuts down, where Python would die of the signal without
-    a word) is ignored: the command's files are complete and its status stands.
+    `ExitCode.INTERRUPTED`; SIGTERM (a `kill`, a batch scheduler's end of job) stops the command
+    the same way, with `ExitCode.TERMINATED`. Run as the console script (`argv` None), either
+    after the command has finished (while the interpreter shuts down, where Python would die of
+    the signal without a word) is ignored: the command's files are complete and its status stands.
     """
     console = argv is None
+    noted: list[int] = []
     try:
-        with _interrupts_witnessed(ignore_afterwards=console) as interrupted:
+        with _interrupts_witnessed(ignore_afterwards=console) as noted:
             try:
-                return _main(argv, interrupted, _ignore_interrupts if console else None)
+                return _main(argv, noted, _ignore_interrupts if console else None)
             except KeyboardInterrupt:
                 _traceback_if_asked()
-                print(_interrupted_message(argv), file=sys.stderr)
-                return ExitCode.INTERRUPTED
+                print(_interrupted_message(argv, noted), file=sys.stderr)
+                return _interrupted_status(noted)
     except KeyboardInterrupt:  # in the instant between the command's end and the handler's removal
-        print(_interrupted_message(argv), file=sys.stderr)
-        return ExitCode.INTERRUPTED
+        print(_interrupted_message(argv, noted), file=sys.stderr)
+        return _interrupted_status(noted)
 
 
 @contextmanager
 def _interrupts_witnessed(ignore_afterwards: bool = False) -> Iterator[list[int]]:
-    """SIGINT raises KeyboardInterrupt as Python's own handler does, and is also noted in the list
-    yielded: a C extension being imported (numpy) can turn the KeyboardInterrupt into an ImportError
-    that does not even mention it. The previous handler is back afterwards (tests call `main`), or
-    SIGINT is ignored from then on with `ignore_afterwards` (the console script, about to exit)."""
+    """SIGINT raises KeyboardInterrupt as Python's own handler does, and SIGTERM raises `Terminated`
+    (a KeyboardInterrupt: every path that keeps a log on Ctrl-C keeps it on SIGTERM); each is also
+    noted in the list yielded: a C extension being imported (numpy) can turn the KeyboardInterrupt
+    into an ImportError that does not even mention it. A process forked from this one (a batch
+    worker, the log's child) that receives SIGTERM dies of it, as before. The previous handlers
+    are back afterwards (tests call `main`), or both signals are ignored from then on with
+    `ignore_afterwards` (the console script, about to exit)."""
+    import os
     import signal
     import threading
 
+    from deltasim.interrupts import Terminated
+
     seen: list[int] = []
-    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
-        yield seen  # not ours to replace (a worker ignoring SIGINT, a caller's own handler)
+    if threading.current_thread() is not threading.main_thread():
+        yield seen  # not ours to replace
         return
+    ours = os.getpid()
 
     def interrupted(signum, frame):
         seen.append(signum)
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGINT, interrupted)
+    def terminated(signum, frame):
+        if os.getpid() != ours:  # inherited by a forked child: the default action, death by SIGTERM
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            os.kill(os.getpid(), signal.SIGTERM)
+            return
+        seen.append(signum)
+        raise Terminated
+
+    replaced = {}  # a handler not Python's default (a worker ignoring SIGINT, a caller's own) is not ours to replace
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        replaced[signal.SIGINT] = signal.signal(signal.SIGINT, interrupted)
+    if signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:
+        replaced[signal.SIGTERM] = signal.signal(signal.SIGTERM, terminated)
     try:
         yield seen
     finally:
-        signal.signal(signal.SIGINT, signal.SIG_IGN if ignore_afterwards else signal.default_int_handler)
+        for signum, previous in replaced.items():
+            signal.signal(signum, signal.SIG_IGN if ignore_afterwards else previous)
 
 
 def _ignore_interrupts() -> None:
@@ -122,6 +155,8 @@ def _ignore_interrupts() -> None:
 
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+        if callable(signal.getsignal(signal.SIGTERM)):  # ours (`_interrupts_witnessed`): the command is done
+            signal.signal(signal.SIGTERM, lambda signum, frame: None)  # not SIG_IGN: one caught already must not raise
 
 
 def _main(argv: Sequence[str] | None, interrupted: list[int], finished=None) -> int:
@@ -155,8 +190,8 @@ def _main(argv: Sequence[str] | None, interrupted: list[int], finished=None) -> 
         except Exception as exc:  # a bug, not a user error: one line unless asked for more
             if interrupted or _caused_by_interrupt(exc):  # Ctrl-C inside a C extension's import comes back as ImportError
                 _traceback_if_asked()
-                print(_interrupted_message(argv), file=sys.stderr)
-                return ExitCode.INTERRUPTED
+                print(_interrupted_message(argv, interrupted), file=sys.stderr)
+                return _interrupted_status(interrupted)
             shown = _traceback_if_asked()
             _say(f"internal error: {type(exc).__name__}: {_first_line(exc)}"
                  + ("" if shown else " (DELTASIM_TRACEBACK=1 shows where)"))

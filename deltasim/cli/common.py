@@ -47,6 +47,8 @@ class ExitCode(enum.IntEnum):
     """A bug (EX_SOFTWARE): any exception that is not a `DeltaSimError`."""
     INTERRUPTED = 130
     """Ctrl-C (128 + SIGINT): logs written so far are kept, marked incomplete."""
+    TERMINATED = 143
+    """SIGTERM (128 + 15: ``kill``, a scheduler's end of job): as Ctrl-C, logs written so far are kept, marked incomplete."""
     PIPE_CLOSED = 141
     """The reader of stdout went away (``deltasim model | head -1``): 128 + SIGPIPE, what a shell
     reports for any filter stopped that way; nothing is printed."""
